@@ -1,0 +1,299 @@
+//! The simulated human operator: an impedance-controlled hand on the leader arm that follows
+//! the cup-stacking script and squeezes with the grip its instruction asks for.
+//!
+//! * Arm joints: `τ_hand = K·(q_d(t) − q_l) − D·q̇_l` with a minimum-jerk reference between
+//!   waypoints solved by inverse kinematics, physiological tremor (8–12 Hz) on the reference,
+//!   and per-episode variation of timing, path and force from the seed.
+//! * Gripper: pushes towards closed with a torque ceiling — the grip force the operator intends
+//!   (soft or strong). Through 4-channel control the follower squeezes the cup until its
+//!   reaction balances the hand, which the operator feels as the leader stalling; the script
+//!   moves on only once it feels the grip settle (reactive, not a replay).
+//!
+//! The hand stiffness is expressed as a bandwidth of the coupled pair: a 4ch pair with DOB
+//! behaves like an inertia 2J/Kf driven by the hand, so `K = ω_h²·2J/Kf`.
+
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::omx;
+use crate::world::{ARM_DOF, CupLayout};
+
+/// The grip an instruction asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GripIntent {
+    /// "softly grasp the cup".
+    Soft,
+    /// "strongly grasp the cup".
+    Strong,
+}
+
+/// Words the operator understands, by intent.
+pub const SOFT_WORDS: &[&str] = &["softly", "soft", "gently", "gentle", "lightly", "light"];
+/// Words the operator understands for a strong grip.
+pub const STRONG_WORDS: &[&str] = &["strongly", "strong", "firmly", "firm", "tightly", "tight", "hard"];
+
+impl GripIntent {
+    /// Reads the intended grip from an instruction, e.g. "softly grasp the cup". Unknown or
+    /// contradictory wording is an error that lists what is understood.
+    pub fn from_instruction(text: &str) -> Result<Self, String> {
+        let lower = text.to_lowercase();
+        let words: Vec<&str> = lower.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).collect();
+        let soft = words.iter().any(|w| SOFT_WORDS.contains(w));
+        let strong = words.iter().any(|w| STRONG_WORDS.contains(w));
+        match (soft, strong) {
+            (true, false) => Ok(Self::Soft),
+            (false, true) => Ok(Self::Strong),
+            _ => Err(format!(
+                "{text:?}: the simulated operator needs exactly one grip word; soft: {}; strong: {} (e.g. \"softly grasp the cup\", \"strongly grasp the cup\")",
+                SOFT_WORDS.join(", "),
+                STRONG_WORDS.join(", ")
+            )),
+        }
+    }
+}
+
+/// Operator parameters (the defaults are what the calibration was done with).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorParams {
+    /// Bandwidth of the hand on the coupled pair [rad/s].
+    pub hand_bandwidth_rad_s: f64,
+    /// Damping ratio of the hand [–].
+    pub hand_damping_ratio: f64,
+    /// Soft grip torque range at Joint5 [N·m].
+    pub soft_grip_nm: (f64, f64),
+    /// Strong grip torque range at Joint5 [N·m].
+    pub strong_grip_nm: (f64, f64),
+    /// Tremor amplitude on the arm reference [rad].
+    pub tremor_rad: f64,
+    /// Tremor of the grip torque, relative [–].
+    pub grip_tremor: f64,
+}
+
+impl Default for OperatorParams {
+    fn default() -> Self {
+        Self {
+            hand_bandwidth_rad_s: 12.0,
+            hand_damping_ratio: 0.9,
+            soft_grip_nm: (0.018, 0.032),
+            strong_grip_nm: (0.160, 0.185),
+            tremor_rad: 0.001,
+            grip_tremor: 0.03,
+        }
+    }
+}
+
+/// Script phases, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Phase {
+    /// Hold still at the start.
+    Settle,
+    /// Move above and behind the cup, opening the gripper.
+    Reach,
+    /// Down to the grasp height behind the cup.
+    PreGrasp,
+    /// Forward around the cup.
+    Approach,
+    /// Close until the grip is felt to settle.
+    Close,
+    /// Lift the cup.
+    Lift,
+    /// Carry it above the base cups.
+    Carry,
+    /// Lower it onto them.
+    Lower,
+    /// Open the gripper until released.
+    Release,
+    /// Back away.
+    Retreat,
+    /// Return home.
+    Home,
+    /// Script finished.
+    Done,
+}
+
+/// The simulated operator.
+#[derive(Debug, Clone)]
+pub struct Operator {
+    intent: GripIntent,
+    grip_nm: f64,
+    params: OperatorParams,
+    stiffness: [f64; 4],
+    damping: [f64; 4],
+    gripper_k: f64,
+    gripper_d: f64,
+    waypoints: Vec<(Phase, [f64; 4], f64)>,
+    phase_index: usize,
+    phase_start_s: f64,
+    from: [f64; 4],
+    tremor_phase: [f64; 5],
+    tremor_hz: [f64; 5],
+    stall_s: f64,
+}
+
+fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
+impl Operator {
+    /// Plans the script for a layout. `inertia` are the controller's nominal inertias
+    /// [kg·m²] and `force_gain` its Kf (the hand is tuned to the coupled pair).
+    pub fn new(
+        intent: GripIntent,
+        layout: &CupLayout,
+        seed: u64,
+        params: OperatorParams,
+        inertia: &[f64; ARM_DOF],
+        force_gain: f64,
+    ) -> Result<Self, String> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0DE7_A70E);
+        let (lo, hi) = match intent {
+            GripIntent::Soft => params.soft_grip_nm,
+            GripIntent::Strong => params.strong_grip_nm,
+        };
+        let grip_nm = rng.random_range(lo..hi);
+        let w = params.hand_bandwidth_rad_s;
+        let kf = force_gain.max(1e-3);
+        let stiffness = std::array::from_fn(|j| w * w * 2.0 * inertia[j] / kf);
+        let damping = std::array::from_fn(|j| 2.0 * params.hand_damping_ratio * w * 2.0 * inertia[j] / kf);
+        let gw = 2.0 * w;
+        let gripper_k = gw * gw * 2.0 * inertia[4] / kf;
+        let gripper_d = 2.0 * gw * 2.0 * inertia[4] / kf;
+
+        let mut jitter = |m: f64| Vector3::new(rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m) * 0.3);
+        let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
+        let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
+        let place = Vector3::new(layout.place_m[0], layout.place_m[1], 0.0);
+        let place_radial = place.normalize();
+        let rest_z = crate::world::BASE_CUP_HEIGHT_M + 0.045;
+        let pts: Vec<(Phase, Vector3<f64>, f64)> = vec![
+            (Phase::Reach, cup - 0.08 * radial + Vector3::new(0.0, 0.0, 0.07) + jitter(0.01), 1.3),
+            (Phase::PreGrasp, cup - 0.075 * radial + jitter(0.004), 0.9),
+            (Phase::Approach, cup + 0.002 * radial, 0.9),
+            (Phase::Close, cup + 0.002 * radial, 0.6),
+            (Phase::Lift, cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005), 1.0),
+            (Phase::Carry, place + Vector3::new(0.0, 0.0, rest_z + 0.025), 1.6),
+            (Phase::Lower, place + Vector3::new(0.0, 0.0, rest_z + 0.001), 0.9),
+            (Phase::Release, place + Vector3::new(0.0, 0.0, rest_z + 0.001), 0.5),
+            (Phase::Retreat, place - 0.08 * place_radial + Vector3::new(0.0, 0.0, rest_z + 0.02), 0.9),
+            (Phase::Home, Vector3::new(0.2, 0.0, 0.17), 1.0),
+        ];
+        let mut waypoints = vec![(Phase::Settle, [0.0; 4], 0.3)];
+        for (phase, p, duration) in pts {
+            let q = omx::inverse_kinematics(&p, 0.0)
+                .ok_or_else(|| format!("operator: waypoint {p:?} for {phase:?} is out of reach"))?;
+            let scale = rng.random_range(0.88..1.12);
+            waypoints.push((phase, q, duration * scale));
+        }
+        let tremor_phase = std::array::from_fn(|_| rng.random_range(0.0..std::f64::consts::TAU));
+        let tremor_hz = std::array::from_fn(|_| rng.random_range(8.0..12.0));
+        Ok(Self {
+            intent,
+            grip_nm,
+            params,
+            stiffness,
+            damping,
+            gripper_k,
+            gripper_d,
+            waypoints,
+            phase_index: 0,
+            phase_start_s: 0.0,
+            from: [0.0; 4],
+            tremor_phase,
+            tremor_hz,
+            stall_s: 0.0,
+        })
+    }
+
+    /// The intended grip.
+    pub fn intent(&self) -> GripIntent {
+        self.intent
+    }
+
+    /// The grip torque this operator aims for in this episode [N·m].
+    pub fn grip_target_nm(&self) -> f64 {
+        self.grip_nm
+    }
+
+    /// Current phase.
+    pub fn phase(&self) -> Phase {
+        self.waypoints.get(self.phase_index).map_or(Phase::Done, |w| w.0)
+    }
+
+    /// Hand torques on the leader [N·m] for this tick, from what the operator sees and feels:
+    /// the leader's angles and velocities.
+    pub fn hand_torque(&mut self, t_s: f64, angle: &[f64; ARM_DOF], velocity: &[f64; ARM_DOF], dt_s: f64) -> [f64; ARM_DOF] {
+        let mut out = [0.0; ARM_DOF];
+        let Some(&(phase, goal, duration)) = self.waypoints.get(self.phase_index) else {
+            // Done: hold the home pose, gripper open.
+            let last = self.waypoints.last().map_or([0.0; 4], |w| w.1);
+            for j in 0..4 {
+                out[j] = self.stiffness[j] * (last[j] - angle[j]) - self.damping[j] * velocity[j];
+            }
+            out[4] = self.gripper_open(angle[4], velocity[4]);
+            return out;
+        };
+        let s = min_jerk((t_s - self.phase_start_s) / duration);
+        for j in 0..4 {
+            let tremor = self.params.tremor_rad * (std::f64::consts::TAU * self.tremor_hz[j] * t_s + self.tremor_phase[j]).sin();
+            let qd = self.from[j] + s * (goal[j] - self.from[j]) + tremor;
+            out[j] = self.stiffness[j] * (qd - angle[j]) - self.damping[j] * velocity[j];
+        }
+        let squeezing = matches!(phase, Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower);
+        out[4] = if squeezing {
+            let tremor = 1.0 + self.params.grip_tremor * (std::f64::consts::TAU * self.tremor_hz[4] * t_s + self.tremor_phase[4]).sin();
+            let push = self.gripper_k * (4.5 - angle[4]) - self.gripper_d * velocity[4];
+            push.min(self.grip_nm * tremor)
+        } else {
+            self.gripper_open(angle[4], velocity[4])
+        };
+        // Phase transitions: timed, except closing (until the grip is felt to settle) and
+        // releasing (until the gripper is felt open).
+        let elapsed = t_s - self.phase_start_s;
+        let done = match phase {
+            Phase::Close => {
+                let stalled = velocity[4].abs() < 0.05 && angle[4] > omx::GRIPPER_OPEN_RAD + 0.8;
+                self.stall_s = if stalled { self.stall_s + dt_s } else { 0.0 };
+                elapsed >= duration && self.stall_s > 0.25 || elapsed > 4.0
+            }
+            Phase::Release => elapsed >= duration && angle[4] < 1.6 || elapsed > 3.0,
+            _ => elapsed >= duration,
+        };
+        if done {
+            self.from = goal;
+            self.phase_index += 1;
+            self.phase_start_s = t_s;
+        }
+        out
+    }
+
+    fn gripper_open(&self, angle: f64, velocity: f64) -> f64 {
+        (self.gripper_k * (1.3 - angle) - self.gripper_d * velocity).clamp(-0.15, 0.15)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn instructions_map_to_intent_and_unknown_wording_is_explained() {
+        assert_eq!(GripIntent::from_instruction("softly grasp the cup"), Ok(GripIntent::Soft));
+        assert_eq!(GripIntent::from_instruction("Strongly grasp the cup."), Ok(GripIntent::Strong));
+        let e = GripIntent::from_instruction("grasp the cup").expect_err("no grip word");
+        assert!(e.contains("softly") && e.contains("strongly"), "{e}");
+        assert!(GripIntent::from_instruction("softly and firmly").is_err());
+    }
+
+    #[test]
+    fn grip_targets_vary_per_seed_within_the_intent_range() {
+        let layout = CupLayout::from_seed(1);
+        let j = omx::NOMINAL_INERTIA_KG_M2;
+        let a = Operator::new(GripIntent::Soft, &layout, 1, OperatorParams::default(), &j, 1.0).expect("plan");
+        let b = Operator::new(GripIntent::Soft, &layout, 2, OperatorParams::default(), &j, 1.0).expect("plan");
+        let s = Operator::new(GripIntent::Strong, &layout, 1, OperatorParams::default(), &j, 1.0).expect("plan");
+        assert_ne!(a.grip_target_nm(), b.grip_target_nm());
+        assert!(a.grip_target_nm() < 0.05 && s.grip_target_nm() > 0.15);
+    }
+}

@@ -1,0 +1,88 @@
+//! Task stages of cup stacking, detected from the physics state: pick (cup lifted in the
+//! grip), move (cup held above the two base cups), place (cup released, resting on both base
+//! cups, still), and the grasp window used for force statistics.
+
+use crate::world::{BASE_CUP_HEIGHT_M, CUP_HEIGHT_M, CupStackingCell};
+
+/// Stage names in order.
+pub const STAGE_NAMES: [&str; 3] = ["pick", "move", "place"];
+
+/// Horizontal distance from the place centre that counts as "above the base cups" [m].
+pub const ABOVE_TOLERANCE_M: f64 = 0.015;
+/// A grip counts as settled this long after both fingers first touch [s]; the grasp window
+/// starts there.
+pub const GRASP_SETTLE_S: f64 = 0.25;
+
+/// Stage tracker, updated every step.
+#[derive(Debug, Clone, Default)]
+pub struct CupStages {
+    /// Sim time each stage was reached [s].
+    pub reached_s: [Option<f64>; 3],
+    /// Start of the grasp window [s].
+    pub grasp_start_s: Option<f64>,
+    /// End of the grasp window (first loss of grip after it started) [s].
+    pub grasp_end_s: Option<f64>,
+    grip_since_s: Option<f64>,
+    resting_since_s: Option<f64>,
+}
+
+impl CupStages {
+    /// Updates from the current physics state.
+    pub fn update(&mut self, cell: &CupStackingCell) {
+        let t = cell.time_s();
+        let fingers = cell.fingers_on_cup();
+        let gripped = fingers[0] && fingers[1];
+        let cup = cell.cup_centre_m();
+        let bottom_z = cup.z - CUP_HEIGHT_M / 2.0;
+        let place = cell.layout().place_m;
+        let off_place = (cup.x - place[0]).hypot(cup.y - place[1]);
+
+        if gripped {
+            let since = *self.grip_since_s.get_or_insert(t);
+            if self.grasp_start_s.is_none() && t - since >= GRASP_SETTLE_S {
+                self.grasp_start_s = Some(t);
+            }
+        } else {
+            self.grip_since_s = None;
+            if self.grasp_start_s.is_some() && self.grasp_end_s.is_none() {
+                self.grasp_end_s = Some(t);
+            }
+        }
+        if self.reached_s[0].is_none() && gripped && bottom_z > 0.01 {
+            self.reached_s[0] = Some(t);
+        }
+        if self.reached_s[0].is_some()
+            && self.reached_s[1].is_none()
+            && gripped
+            && off_place < ABOVE_TOLERANCE_M
+            && bottom_z > BASE_CUP_HEIGHT_M - 0.005
+        {
+            self.reached_s[1] = Some(t);
+        }
+        let on_both = cell.cup_on_base_cups();
+        let resting = !fingers[0] && !fingers[1]
+            && on_both[0]
+            && on_both[1]
+            && cell.cup_speed_m_s() < 0.02
+            && off_place < 0.025
+            && (bottom_z - BASE_CUP_HEIGHT_M).abs() < 0.006;
+        if resting && self.reached_s[1].is_some() {
+            let since = *self.resting_since_s.get_or_insert(t);
+            if self.reached_s[2].is_none() && t - since >= 0.2 {
+                self.reached_s[2] = Some(t);
+            }
+        } else {
+            self.resting_since_s = None;
+        }
+    }
+
+    /// Every stage reached.
+    pub fn success(&self) -> bool {
+        self.reached_s.iter().all(Option::is_some)
+    }
+
+    /// Whether the cup currently rests on both base cups (the place condition holds now).
+    pub fn resting(&self) -> bool {
+        self.resting_since_s.is_some()
+    }
+}

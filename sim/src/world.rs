@@ -1,0 +1,649 @@
+//! The cup-stacking cell: a rapier3d world with a torque-driven OpenManipulator-X follower on a
+//! table with three deformable paper cups, and an identical leader arm that touches nothing.
+//!
+//! * Arms are multibodies (reduced coordinates), driven only by joint torques applied as equal
+//!   and opposite pairs on child and parent links. Rapier's default per-DOF damping is zeroed;
+//!   the plant's friction is the explicit viscous term `omx::VISCOUS_FRICTION_NM_S`.
+//! * The gripper motor (Joint5) drives two prismatic fingers through a DOF coupling
+//!   (`s_right = s_left`): the motor angle is `omx::gripper_angle_rad(gap)`.
+//! * A paper cup is two half-cup shells joined by a prismatic spring-damper across the grip axis
+//!   (`CUP_WALL_STIFFNESS_N_M`), so a grip compresses it by `F/k`: a soft and a strong grip end
+//!   at clearly different Joint5 angles and torques.
+//! * Fixed 1 ms step; the world is built only from the seed, so a seed replays exactly.
+
+use bilat_schemas::robot::RobotSpec;
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+
+use crate::omx;
+
+/// Physics step [s].
+pub const STEP_S: f64 = 0.001;
+/// Number of joints per arm (4 revolute + gripper motor).
+pub const ARM_DOF: usize = 5;
+/// Cup height [m].
+pub const CUP_HEIGHT_M: f64 = 0.08;
+/// Cup width across the grip axis, uncompressed [m].
+pub const CUP_WIDTH_M: f64 = 0.055;
+/// Mass of one half cup [kg] (a paper cup is ~10 g).
+pub const CUP_HALF_MASS_KG: f64 = 0.005;
+/// Wall stiffness across the grip axis [N/m]: with the gripper transmission this is
+/// ≈ 0.83 N·m/rad at Joint5, so soft (~0.025 N·m) and strong (~0.17 N·m) grips differ by ~0.18 rad.
+pub const CUP_WALL_STIFFNESS_N_M: f64 = 4600.0;
+/// Wall damping [N·s/m].
+pub const CUP_WALL_DAMPING_N_S_M: f64 = 15.0;
+/// Base cup radius and height [m] (upside-down cups the stacked cup is placed on).
+pub const BASE_CUP_RADIUS_M: f64 = 0.025;
+/// Base cup height [m].
+pub const BASE_CUP_HEIGHT_M: f64 = 0.08;
+/// Distance of each base cup centre from the place centre, along the grip axis [m].
+pub const BASE_CUP_OFFSET_M: f64 = 0.03;
+
+/// Which arm of a bilateral pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// The arm the operator (or the policy) drives.
+    Leader,
+    /// The arm that touches the scene.
+    Follower,
+}
+
+/// RGB colour of a rendered collider.
+pub type Rgb = [u8; 3];
+
+/// A collider the cameras draw, with its colour.
+#[derive(Debug, Clone, Copy)]
+pub struct Drawable {
+    /// The collider.
+    pub collider: ColliderHandle,
+    /// Its colour.
+    pub rgb: Rgb,
+}
+
+/// One simulated arm: link bodies, joint kinds, the finger colliders.
+#[derive(Debug, Clone)]
+pub struct Arm {
+    /// Base (fixed), turntable, upper arm, forearm, wrist, left finger, right finger.
+    pub bodies: [RigidBodyHandle; 7],
+    /// Finger colliders (follower only).
+    pub fingers: Option<[ColliderHandle; 2]>,
+    /// Last torques applied [N·m], joints 1–5.
+    torque_nm: [f64; ARM_DOF],
+}
+
+/// Where the cups are in one episode (from the seed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CupLayout {
+    /// Centre of the cup to pick, on the table [m].
+    pub pick_m: [f64; 2],
+    /// Centre between the two base cups [m].
+    pub place_m: [f64; 2],
+}
+
+impl CupLayout {
+    /// Nominal layout ± a few centimetres from the seed.
+    pub fn from_seed(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0FF_EE00);
+        let polar = |r: f64, yaw: f64| [r * yaw.cos(), r * yaw.sin()];
+        let mut pick = polar(0.235, 0.5);
+        let mut place = polar(0.235, -0.5);
+        pick[0] += rng.random_range(-0.015..0.015);
+        pick[1] += rng.random_range(-0.015..0.015);
+        place[0] += rng.random_range(-0.01..0.01);
+        place[1] += rng.random_range(-0.01..0.01);
+        Self { pick_m: pick, place_m: place }
+    }
+}
+
+/// The cup-stacking cell.
+pub struct CupStackingCell {
+    world: PhysicsWorld,
+    leader: Arm,
+    follower: Arm,
+    /// Cup halves (bodies) and their colliders.
+    cup: [RigidBodyHandle; 2],
+    cup_colliders: [ColliderHandle; 2],
+    base_cups: [ColliderHandle; 2],
+    layout: CupLayout,
+    drawables: Vec<Drawable>,
+    spec: RobotSpec,
+    steps: u64,
+}
+
+fn v3(x: f64, y: f64, z: f64) -> Vector {
+    Vector::new(x as f32, y as f32, z as f32)
+}
+
+fn to_na(v: Vector) -> Vector3<f64> {
+    Vector3::new(f64::from(v.x), f64::from(v.y), f64::from(v.z))
+}
+
+/// Points of a vertical prism over a regular polygon (`half = true`: the half with y ≥ 0).
+/// Vertices sit half a step off the axes, so the prism shows a flat face towards +y at
+/// distance `apothem_m`.
+fn prism_points(apothem_m: f64, height: f64, segments: usize, half: bool) -> Vec<Vector> {
+    let step = 2.0 * std::f64::consts::PI / segments as f64;
+    let radius = apothem_m / (step / 2.0).cos();
+    let mut angles: Vec<f64> = (0..segments).map(|k| (k as f64 + 0.5) * step).collect();
+    if half {
+        angles.retain(|a| *a < std::f64::consts::PI);
+        angles.push(0.0);
+        angles.push(std::f64::consts::PI);
+    }
+    let mut pts = Vec::with_capacity(2 * angles.len());
+    for a in angles {
+        let (mut x, y) = (radius * a.cos(), (radius * a.sin()).max(0.0));
+        if half && (a == 0.0 || a == std::f64::consts::PI) {
+            x = a.cos() * apothem_m;
+        }
+        pts.push(v3(x, y, -height / 2.0));
+        pts.push(v3(x, y, height / 2.0));
+    }
+    pts
+}
+
+fn rod_inertia(mass: f64, length: f64, axis: usize) -> Vector {
+    let i = mass * length * length / 12.0;
+    let small = mass * 0.02 * 0.02 / 6.0;
+    let mut v = [i + small, i + small, i + small];
+    v[axis] = small;
+    v3(v[0], v[1], v[2])
+}
+
+impl CupStackingCell {
+    /// Builds the cell for a seed: cup positions vary by a few centimetres.
+    pub fn new(seed: u64) -> Self {
+        let layout = CupLayout::from_seed(seed);
+        let mut world = PhysicsWorld::new();
+        world.gravity = v3(0.0, 0.0, -9.81);
+        let ip = &mut world.integration_parameters;
+        ip.dt = STEP_S as f32;
+        ip.contact_softness = SpringCoefficients::new(1000.0, 1.0);
+        ip.static_contact_softness = SpringCoefficients::new(1000.0, 1.0);
+        ip.contact_recycling = false;
+        ip.num_solver_iterations = 4;
+
+        let mut drawables = Vec::new();
+        // Table: top surface at z = 0.
+        let table = world.bodies.insert(RigidBodyBuilder::fixed().translation(v3(0.2, 0.0, -0.01)));
+        let h = world.colliders.insert_with_parent(
+            ColliderBuilder::cuboid(0.35, 0.4, 0.01).friction(0.6),
+            table,
+            &mut world.bodies,
+        );
+        drawables.push(Drawable { collider: h, rgb: [150, 120, 90] });
+
+        let follower = build_arm(&mut world, true, &mut drawables);
+        let leader = build_arm(&mut world, false, &mut drawables);
+
+        // Cup to pick: two halves, grip axis = the tangent at its bearing from the robot base.
+        let yaw = layout.pick_m[1].atan2(layout.pick_m[0]);
+        let rot = Rotation::from_rotation_z((yaw + std::f64::consts::FRAC_PI_2) as f32);
+        // Tangent direction (left of the approach), in world: the cup-local +y after `rot`.
+        let mut cup = [RigidBodyHandle::invalid(); 2];
+        let mut cup_colliders = [ColliderHandle::invalid(); 2];
+        let centre = v3(layout.pick_m[0], layout.pick_m[1], CUP_HEIGHT_M / 2.0 + 1e-4);
+        for (i, sign) in [1.0_f32, -1.0].into_iter().enumerate() {
+            // Both halves share the cup's orientation; half 0 is the +y shell, half 1 the −y
+            // shell (cup-local y is the grip axis).
+            let body = world.bodies.insert(
+                RigidBodyBuilder::dynamic()
+                    .pose(Pose::from_parts(centre, rot))
+                    .can_sleep(false)
+                    .additional_mass_properties(MassProperties::new(
+                        Vector::new(0.0, sign * 0.01, 0.0),
+                        CUP_HALF_MASS_KG as f32,
+                        v3(3e-6, 3e-6, 2e-6),
+                    )),
+            );
+            let q = (CUP_WIDTH_M / 4.0) as f32;
+            let collider = ColliderBuilder::cuboid(q * 1.9, q, (CUP_HEIGHT_M / 2.0) as f32)
+                .translation(Vector::new(0.0, sign * q, 0.0))
+                // The halves slide through each other's faces: only the wall spring joins them.
+                .collision_groups(if i == 0 {
+                    InteractionGroups::all().with_memberships(Group::GROUP_2).with_filter(!Group::GROUP_3)
+                } else {
+                    InteractionGroups::all().with_memberships(Group::GROUP_3).with_filter(!Group::GROUP_2)
+                })
+                .density(0.0)
+                .friction(0.9);
+            let c = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
+            drawables.push(Drawable { collider: c, rgb: [235, 235, 240] });
+            cup[i] = body;
+            cup_colliders[i] = c;
+        }
+        // The compliant wall: a prismatic spring along the grip axis between the halves.
+        let joint = PrismaticJointBuilder::new(Vector::Y)
+            .local_anchor1(Vector::ZERO)
+            .local_anchor2(Vector::ZERO)
+            .limits([-0.012, 0.012])
+            .motor_model(MotorModel::ForceBased)
+            .motor_position(0.0, CUP_WALL_STIFFNESS_N_M as f32, CUP_WALL_DAMPING_N_S_M as f32)
+            .contacts_enabled(false);
+        world.impulse_joints.insert(cup[0], cup[1], joint, true);
+
+        // Base cups: fixed upside-down cups either side of the place centre, along the tangent.
+        let pyaw = layout.place_m[1].atan2(layout.place_m[0]);
+        let tangent = [-pyaw.sin(), pyaw.cos()];
+        let mut base_cups = [ColliderHandle::invalid(); 2];
+        for (i, s) in [1.0, -1.0].into_iter().enumerate() {
+            let pos = v3(
+                layout.place_m[0] + s * BASE_CUP_OFFSET_M * tangent[0],
+                layout.place_m[1] + s * BASE_CUP_OFFSET_M * tangent[1],
+                BASE_CUP_HEIGHT_M / 2.0,
+            );
+            let body = world.bodies.insert(RigidBodyBuilder::fixed().translation(pos));
+            let pts = prism_points(BASE_CUP_RADIUS_M, BASE_CUP_HEIGHT_M, 12, false);
+            let c = world.colliders.insert_with_parent(
+                ColliderBuilder::convex_hull(&pts).expect("base cup hull").friction(0.8),
+                body,
+                &mut world.bodies,
+            );
+            drawables.push(Drawable { collider: c, rgb: [200, 60, 50] });
+            base_cups[i] = c;
+        }
+
+        let mut cell = Self {
+            world,
+            leader,
+            follower,
+            cup,
+            cup_colliders,
+            base_cups,
+            layout,
+            drawables,
+            spec: RobotSpec::open_manipulator_x(),
+            steps: 0,
+        };
+        cell.finish_multibodies();
+        cell
+    }
+
+    /// Resolves the fixed roots, zeroes rapier's default damping, sets armature and couples
+    /// the fingers. Must run before the first step (DOF indices shift when roots collapse).
+    fn finish_multibodies(&mut self) {
+        for arm in [&self.leader, &self.follower] {
+            let Some(link) = self.world.multibody_joints.rigid_body_link(arm.bodies[1]).copied() else {
+                continue;
+            };
+            let bodies = &self.world.bodies;
+            let Some(mb) = self.world.multibody_joints.get_multibody_mut(link.multibody) else {
+                continue;
+            };
+            mb.forward_kinematics(bodies, false);
+            let n = mb.ndofs();
+            mb.damping_mut().fill(0.0);
+            let mut link_ids = [0usize; 7];
+            for (k, b) in arm.bodies.iter().enumerate() {
+                link_ids[k] = mb.links().find(|l| l.rigid_body_handle() == *b).map_or(0, |l| l.link_id());
+            }
+            let finger_mass_eff = 2.0 * omx::GRIPPER_INERTIA_KG_M2
+                / (omx::GRIPPER_GAP_PER_RAD_M * omx::GRIPPER_GAP_PER_RAD_M);
+            let assembly: Vec<usize> = link_ids
+                .iter()
+                .map(|&id| mb.link(id).map_or(0, |l| l.assembly_id()))
+                .collect();
+            let arm_arm = mb.armature_mut();
+            for k in 1..5 {
+                if assembly[k] < n {
+                    arm_arm[assembly[k]] = omx::ARM_ARMATURE_KG_M2 as f32;
+                }
+            }
+            for k in 5..7 {
+                if assembly[k] < n {
+                    arm_arm[assembly[k]] = (finger_mass_eff - omx::LINK_MASS_KG[4]) as f32;
+                }
+            }
+            mb.add_dof_coupling(MultibodyDofCoupling {
+                link1: link_ids[5],
+                dof1: 0,
+                axis1: 0,
+                link2: link_ids[6],
+                dof2: 0,
+                axis2: 0,
+                coeff: 1.0,
+                offset: 0.0,
+            });
+        }
+    }
+
+    /// The robot spec of this cell.
+    pub fn spec(&self) -> &RobotSpec {
+        &self.spec
+    }
+
+    /// Cup positions of this episode.
+    pub fn layout(&self) -> CupLayout {
+        self.layout
+    }
+
+    /// Simulated time [s].
+    pub fn time_s(&self) -> f64 {
+        self.steps as f64 * STEP_S
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn arm(&self, role: Role) -> &Arm {
+        match role {
+            Role::Leader => &self.leader,
+            Role::Follower => &self.follower,
+        }
+    }
+
+    /// Reads the joint coordinate and velocity of one link of an arm.
+    fn link_coord(&self, body: RigidBodyHandle) -> (f64, f64) {
+        let Some(link) = self.world.multibody_joints.rigid_body_link(body) else {
+            return (0.0, 0.0);
+        };
+        let Some(mb) = self.world.multibody_joints.get_multibody(link.multibody) else {
+            return (0.0, 0.0);
+        };
+        let Some(l) = mb.link(link.id) else { return (0.0, 0.0) };
+        let coords = l.joint().coords();
+        let locked = l.joint().data.locked_axes;
+        // The free axis: angular X for revolute, linear X for prismatic (joint frame).
+        let axis = if locked.contains(JointAxesMask::LIN_X) { 3 } else { 0 };
+        let vel = mb.joint_velocity(l);
+        (f64::from(coords[axis]), vel.iter().next().map_or(0.0, |v| f64::from(*v)))
+    }
+
+    /// Joint angles [rad] and velocities [rad/s] of an arm, joints 1–5 (Joint5 = gripper motor).
+    pub fn read(&self, role: Role, angle: &mut [f64; ARM_DOF], velocity: &mut [f64; ARM_DOF]) {
+        let arm = self.arm(role);
+        for j in 0..4 {
+            let (q, v) = self.link_coord(arm.bodies[j + 1]);
+            angle[j] = q;
+            velocity[j] = v;
+        }
+        // s = travel of each finger inward; gap = open gap − (s_left + s_right).
+        let (sl, vl) = self.link_coord(arm.bodies[5]);
+        let (sr, vr) = self.link_coord(arm.bodies[6]);
+        angle[4] = omx::GRIPPER_OPEN_RAD + (sl + sr) / omx::GRIPPER_GAP_PER_RAD_M;
+        velocity[4] = (vl + vr) / omx::GRIPPER_GAP_PER_RAD_M;
+    }
+
+    /// Sets the joint torques [N·m] an arm's motors apply during the next step, clamped to the
+    /// actuator limit of the spec.
+    pub fn set_torques(&mut self, role: Role, torque_nm: &[f64; ARM_DOF]) {
+        let limits: [f64; ARM_DOF] = std::array::from_fn(|j| self.spec.arms[0].joints[j].max_torque_nm);
+        let arm = match role {
+            Role::Leader => &mut self.leader,
+            Role::Follower => &mut self.follower,
+        };
+        for j in 0..ARM_DOF {
+            arm.torque_nm[j] = torque_nm[j].clamp(-limits[j], limits[j]);
+        }
+    }
+
+    /// The torques that were applied in the last step [N·m].
+    pub fn applied_torques(&self, role: Role) -> [f64; ARM_DOF] {
+        self.arm(role).torque_nm
+    }
+
+    fn apply_arm_forces(&mut self, role: Role) {
+        let mut angle = [0.0; ARM_DOF];
+        let mut vel = [0.0; ARM_DOF];
+        self.read(role, &mut angle, &mut vel);
+        let arm = self.arm(role).clone();
+        for b in &arm.bodies {
+            if let Some(rb) = self.world.bodies.get_mut(*b) {
+                rb.reset_forces(false);
+                rb.reset_torques(false);
+            }
+        }
+        // Plant friction (viscous) adds to the motor torque.
+        let tau: [f64; ARM_DOF] = std::array::from_fn(|j| arm.torque_nm[j] - omx::VISCOUS_FRICTION_NM_S * vel[j]);
+        // Revolute joints: the axis in world is the parent's rotation times the local axis.
+        let axes_local = [Vector::Z, Vector::Y, Vector::Y, Vector::Y];
+        for j in 0..4 {
+            let (parent, child) = (arm.bodies[j], arm.bodies[j + 1]);
+            let Some(p) = self.world.bodies.get(parent) else { continue };
+            let axis = p.rotation() * axes_local[j];
+            let t = axis * tau[j] as f32;
+            if let Some(c) = self.world.bodies.get_mut(child) {
+                c.add_torque(t, true);
+            }
+            if let Some(p) = self.world.bodies.get_mut(parent) {
+                p.add_torque(-t, true);
+            }
+        }
+        // Gripper: each finger pushed inward with τ5 / (gap per rad).
+        let force = tau[4] / omx::GRIPPER_GAP_PER_RAD_M;
+        let wrist = arm.bodies[4];
+        let Some(w) = self.world.bodies.get(wrist) else { return };
+        let inward_left = w.rotation() * Vector::new(0.0, -1.0, 0.0);
+        for (k, dir) in [(5, inward_left), (6, -inward_left)] {
+            let f = dir * force as f32;
+            let Some(c) = self.world.bodies.get_mut(arm.bodies[k]) else { continue };
+            let at = c.center_of_mass();
+            c.add_force(f, true);
+            if let Some(w) = self.world.bodies.get_mut(wrist) {
+                w.add_force_at_point(-f, at, true);
+            }
+        }
+    }
+
+    /// Advances the world by one 1 ms step with the torques last set.
+    pub fn step(&mut self) {
+        self.apply_arm_forces(Role::Leader);
+        self.apply_arm_forces(Role::Follower);
+        self.world.step();
+        self.steps += 1;
+    }
+
+    /// Colliders the cameras draw.
+    pub fn drawables(&self) -> &[Drawable] {
+        &self.drawables
+    }
+
+    /// The collider set (for rendering).
+    pub fn colliders(&self) -> &ColliderSet {
+        &self.world.colliders
+    }
+
+    /// World pose of the follower's wrist (gripper body), for the gripper camera.
+    pub fn follower_wrist_pose(&self) -> Pose {
+        self.world.bodies.get(self.follower.bodies[4]).map_or(Pose::IDENTITY, |b| *b.position())
+    }
+
+    /// Centre of the cup to stack [m] (mean of its halves).
+    pub fn cup_centre_m(&self) -> Vector3<f64> {
+        let p = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.translation()));
+        0.5 * (p(self.cup[0]) + p(self.cup[1]))
+    }
+
+    /// Speed of the cup's centre [m/s].
+    pub fn cup_speed_m_s(&self) -> f64 {
+        let v = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.linvel()));
+        (0.5 * (v(self.cup[0]) + v(self.cup[1]))).norm()
+    }
+
+    /// Separation of the cup halves relative to rest (negative = compressed) [m].
+    pub fn cup_compression_m(&self) -> f64 {
+        let p = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.translation()));
+        (p(self.cup[0]) - p(self.cup[1])).norm()
+    }
+
+    fn touching(&self, a: ColliderHandle, b: ColliderHandle) -> bool {
+        self.world
+            .narrow_phase
+            .contact_pair(a, b)
+            .is_some_and(ContactPair::has_any_active_contact)
+    }
+
+    /// Whether each follower finger touches the cup (left, right).
+    pub fn fingers_on_cup(&self) -> [bool; 2] {
+        let Some(f) = self.follower.fingers else { return [false; 2] };
+        std::array::from_fn(|k| self.cup_colliders.iter().any(|c| self.touching(f[k], *c)))
+    }
+
+    /// Normal force of each follower finger on the cup [N] (from the last step's impulses).
+    pub fn finger_forces_n(&self) -> [f64; 2] {
+        let Some(f) = self.follower.fingers else { return [0.0; 2] };
+        std::array::from_fn(|k| {
+            self.cup_colliders
+                .iter()
+                .filter_map(|c| self.world.narrow_phase.contact_pair(f[k], *c))
+                .map(|p| f64::from(p.total_impulse_magnitude()) / STEP_S)
+                .sum()
+        })
+    }
+
+    /// Whether the cup touches each base cup.
+    pub fn cup_on_base_cups(&self) -> [bool; 2] {
+        std::array::from_fn(|k| self.cup_colliders.iter().any(|c| self.touching(self.base_cups[k], *c)))
+    }
+
+    /// Whether the cup touches the table.
+    pub fn cup_on_table(&self) -> bool {
+        self.cup_centre_m().z < CUP_HEIGHT_M / 2.0 + 0.003
+    }
+}
+
+/// Builds one OpenManipulator-X multibody at the zero pose; the follower gets colliders.
+fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawable>) -> Arm {
+    use omx::{FOREARM_M, HAND_M, J1_M, J2_M, LINK_MASS_KG, UPPER_ARM_M};
+    let j1 = v3(J1_M[0], J1_M[1], J1_M[2]);
+    let j2 = v3(J2_M[0], J2_M[1], J2_M[2]);
+    let j3 = j2 + v3(UPPER_ARM_M[0], 0.0, UPPER_ARM_M[1]);
+    let j4 = j3 + v3(FOREARM_M, 0.0, 0.0);
+    let ee = j4 + v3(HAND_M, 0.0, 0.0);
+    let pad_half = 0.004;
+    let finger_y = (omx::GRIPPER_GAP_OPEN_M / 2.0 + pad_half) as f32;
+    let origins = [
+        Vector::ZERO,
+        j1,
+        j2,
+        j3,
+        j4,
+        ee + Vector::new(0.0, finger_y, 0.0),
+        ee + Vector::new(0.0, -finger_y, 0.0),
+    ];
+    let upper_len = UPPER_ARM_M[0].hypot(UPPER_ARM_M[1]);
+    let wrist_mass = LINK_MASS_KG[3];
+    let mprops = [
+        None,
+        Some(MassProperties::new(v3(0.0, 0.0, 0.03), LINK_MASS_KG[0] as f32, v3(1e-4, 1e-4, 1e-4))),
+        Some(MassProperties::new((j3 - j2) * 0.5, LINK_MASS_KG[1] as f32, rod_inertia(LINK_MASS_KG[1], upper_len, 2))),
+        Some(MassProperties::new(v3(FOREARM_M / 2.0, 0.0, 0.0), LINK_MASS_KG[2] as f32, rod_inertia(LINK_MASS_KG[2], FOREARM_M, 0))),
+        Some(MassProperties::new(v3(0.06, 0.0, 0.0), wrist_mass as f32, rod_inertia(wrist_mass, 0.1, 0))),
+        Some(MassProperties::new(Vector::ZERO, LINK_MASS_KG[4] as f32, v3(1e-6, 1e-6, 1e-6))),
+        Some(MassProperties::new(Vector::ZERO, LINK_MASS_KG[4] as f32, v3(1e-6, 1e-6, 1e-6))),
+    ];
+    let mut bodies = [RigidBodyHandle::invalid(); 7];
+    for k in 0..7 {
+        let builder = if k == 0 { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
+        let mut builder = builder.translation(origins[k]).can_sleep(false);
+        if let Some(m) = mprops[k] {
+            builder = builder.additional_mass_properties(m);
+        }
+        bodies[k] = world.bodies.insert(builder);
+    }
+    let spec = RobotSpec::open_manipulator_x();
+    let lim = |j: usize| [spec.arms[0].joints[j].lower_rad as f32, spec.arms[0].joints[j].upper_rad as f32];
+    let axes = [Vector::Z, Vector::Y, Vector::Y, Vector::Y];
+    for j in 0..4 {
+        let joint = RevoluteJointBuilder::new(axes[j])
+            .local_anchor1(origins[j + 1] - origins[j])
+            .local_anchor2(Vector::ZERO)
+            .limits(lim(j))
+            .contacts_enabled(false);
+        world.multibody_joints.insert(bodies[j], bodies[j + 1], joint, true);
+    }
+    let max_travel = (omx::finger_travel_m(5.1)) as f32;
+    for (k, inward) in [(5, Vector::new(0.0, -1.0, 0.0)), (6, Vector::new(0.0, 1.0, 0.0))] {
+        let joint = PrismaticJointBuilder::new(inward)
+            .local_anchor1(origins[k] - j4)
+            .local_anchor2(Vector::ZERO)
+            .limits([0.0, max_travel])
+            .contacts_enabled(false);
+        world.multibody_joints.insert(bodies[4], bodies[k], joint, true);
+    }
+    let mut fingers = None;
+    if follower {
+        let grey = [60, 60, 70];
+        let blue = [40, 90, 200];
+        let mut add = |world: &mut PhysicsWorld, body: RigidBodyHandle, builder: ColliderBuilder, rgb: Rgb| {
+            let c = world.colliders.insert_with_parent(builder.density(0.0), body, &mut world.bodies);
+            drawables.push(Drawable { collider: c, rgb });
+            c
+        };
+        add(world, bodies[0], ColliderBuilder::cuboid(0.03, 0.03, 0.008).translation(v3(0.0, 0.0, 0.008)), grey);
+        add(world, bodies[1], ColliderBuilder::cuboid(0.02, 0.02, 0.025).translation(v3(0.0, 0.0, 0.03)), grey);
+        let tilt = (UPPER_ARM_M[0].atan2(UPPER_ARM_M[1])) as f32;
+        add(
+            world,
+            bodies[2],
+            ColliderBuilder::cuboid(0.013, 0.013, (upper_len / 2.0) as f32)
+                .translation((j3 - j2) * 0.5)
+                .rotation(Vector::new(0.0, tilt, 0.0)),
+            blue,
+        );
+        add(world, bodies[3], ColliderBuilder::cuboid((FOREARM_M / 2.0) as f32, 0.013, 0.013).translation(v3(FOREARM_M / 2.0, 0.0, 0.0)), blue);
+        add(world, bodies[4], ColliderBuilder::cuboid(0.04, 0.045, 0.012).translation(v3(0.045, 0.0, 0.0)), grey);
+        let pad = ColliderBuilder::cuboid(0.02, pad_half as f32, 0.012).friction(1.0);
+        let l = add(world, bodies[5], pad.clone(), [30, 30, 30]);
+        let r = add(world, bodies[6], pad, [30, 30, 30]);
+        fingers = Some([l, r]);
+    }
+    Arm { bodies, fingers, torque_nm: [0.0; ARM_DOF] }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Joint-space PD with the identified gravity model holds a pose; a constant gripper torque
+    /// squeezes the cup to the angle the wall stiffness predicts.
+    #[test]
+    fn pd_holds_pose_and_grip_compresses_cup() {
+        let mut cell = CupStackingCell::new(3);
+        let layout = cell.layout();
+        let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
+        let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
+        let high = omx::inverse_kinematics(&(cup - 0.07 * radial + Vector3::new(0.0, 0.0, 0.08)), 0.0).expect("reachable");
+        let pre = omx::inverse_kinematics(&(cup - 0.07 * radial), 0.0).expect("reachable");
+        let q_goal = omx::inverse_kinematics(&cup, 0.0).expect("reachable");
+        let (mut q, mut v) = ([0.0; ARM_DOF], [0.0; ARM_DOF]);
+        let mut grip_tau = -0.2;
+        for step in 0..6000 {
+            cell.read(Role::Follower, &mut q, &mut v);
+            let smooth = |x: f64| {
+                let s = x.clamp(0.0, 1.0);
+                s * s * (3.0 - 2.0 * s)
+            };
+            let t = step as f64 / 1000.0;
+            let (a, b, c) = (smooth(t), smooth(t - 1.0), smooth(t - 2.0));
+            let qa = [q[0], q[1], q[2], q[3]];
+            let g = omx::gravity_torque_nm(&qa, 9.81);
+            let mut tau = [0.0; ARM_DOF];
+            for j in 0..4 {
+                let qd = a * high[j] + b * (pre[j] - high[j]) + c * (q_goal[j] - pre[j]);
+                tau[j] = g[j] + 60.0 * (qd - q[j]) - 3.0 * v[j];
+            }
+            if step > 3000 {
+                grip_tau = 0.17;
+            }
+            tau[4] = grip_tau;
+            cell.set_torques(Role::Follower, &tau);
+            cell.step();
+            if step % 500 == 0 {
+                eprintln!("t={:.2} F={:?} grip={:.3} fingers={:?} comp={:.4} cup={:?} ee={:?}", cell.time_s(), cell.finger_forces_n(), q[4], cell.fingers_on_cup(), cell.cup_compression_m(), cell.cup_centre_m().as_slice(), omx::grip_centre_m(&[q[0], q[1], q[2], q[3]]).as_slice());
+            }
+        }
+        cell.read(Role::Follower, &mut q, &mut v);
+        for j in 0..4 {
+            assert!((q[j] - q_goal[j]).abs() < 0.05, "joint {j}: {} vs {}", q[j], q_goal[j]);
+        }
+        assert_eq!(cell.fingers_on_cup(), [true, true]);
+        let predicted = omx::gripper_angle_rad(CUP_WIDTH_M) + 0.17 / (CUP_WALL_STIFFNESS_N_M * omx::GRIPPER_GAP_PER_RAD_M.powi(2));
+        eprintln!("grip angle {} predicted {predicted}", q[4]);
+        assert!((q[4] - predicted).abs() < 0.03);
+    }
+}
