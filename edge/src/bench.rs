@@ -5,11 +5,11 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use bilat_schemas::keys::RobotId;
-use bilat_sim::camera::{cup_cell_cameras, Renderer};
+use bilat_sim::camera::{Renderer, cup_cell_cameras};
 use bilat_sim::omx;
 use bilat_sim::world::{ARM_DOF, CupStackingCell, Role};
 
-use crate::collect::{gravity, run_episode, CollectConfig, Task};
+use crate::collect::{CollectConfig, Task, gravity, run_episode};
 use crate::controller::{BilateralConfig, BilateralController};
 
 /// Runs the benchmarks and prints a table.
@@ -17,7 +17,11 @@ pub fn run(camera_width: usize, camera_height: usize) -> anyhow::Result<()> {
     println!("bilat-edge bench (one thread)");
     // Controller tick: 4ch + DOB + RFOB for both arms, all joints.
     let cfg = BilateralConfig::default();
-    let mut c = BilateralController::new(&cfg, &omx::NOMINAL_INERTIA_KG_M2, omx::VISCOUS_FRICTION_NM_S)?;
+    let mut c = BilateralController::new(
+        &cfg,
+        &omx::NOMINAL_INERTIA_KG_M2,
+        omx::VISCOUS_FRICTION_NM_S,
+    )?;
     let n = 200_000;
     let (mut ql, qf, g) = ([0.1; ARM_DOF], [0.12; ARM_DOF], [0.0; ARM_DOF]);
     let t0 = Instant::now();
@@ -26,13 +30,19 @@ pub fn run(camera_width: usize, camera_height: usize) -> anyhow::Result<()> {
         black_box(c.tick(black_box(&ql), black_box(&qf), &g, &g));
     }
     let tick_ns = t0.elapsed().as_nanos() as f64 / f64::from(n);
-    println!("  controller tick ({} joints, leader + follower): {tick_ns:8.0} ns", 2 * ARM_DOF);
+    println!(
+        "  controller tick ({} joints, leader + follower): {tick_ns:8.0} ns",
+        2 * ARM_DOF
+    );
     let t0 = Instant::now();
     for i in 0..n {
         ql[0] = (i as f64 * 1e-3).sin();
         black_box(gravity(black_box(&ql)));
     }
-    println!("  gravity model (one arm):                       {:8.0} ns", t0.elapsed().as_nanos() as f64 / f64::from(n));
+    println!(
+        "  gravity model (one arm):                       {:8.0} ns",
+        t0.elapsed().as_nanos() as f64 / f64::from(n)
+    );
 
     // Simulation step without cameras.
     let mut cell = CupStackingCell::new(1);
@@ -54,14 +64,25 @@ pub fn run(camera_width: usize, camera_height: usize) -> anyhow::Result<()> {
         r.render(&cell, &cams[k % cams.len()], &mut img);
     }
     let frame_us = t0.elapsed().as_secs_f64() * 1e6 / frames as f64;
-    println!("  camera frame {camera_width}x{camera_height}:                          {frame_us:8.1} µs");
+    println!(
+        "  camera frame {camera_width}x{camera_height}:                          {frame_us:8.1} µs"
+    );
     let with_cams = step_us + frame_us * cams.len() as f64 / 10.0;
-    println!("  sim step with {} cameras at 100 Hz (amortised): {with_cams:8.1} µs  ({:.0}× real time)", cams.len(), 1000.0 / with_cams);
+    println!(
+        "  sim step with {} cameras at 100 Hz (amortised): {with_cams:8.1} µs  ({:.0}× real time)",
+        cams.len(),
+        1000.0 / with_cams
+    );
 
     // Whole collection: one episode with recording (no Zenoh), wall vs sim time.
     let dir = std::env::temp_dir().join(format!("bilat-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let mut cc = CollectConfig::new(Task::CupStacking, "softly grasp the cup", dir.clone(), RobotId::new("bench")?);
+    let mut cc = CollectConfig::new(
+        Task::CupStacking,
+        "softly grasp the cup",
+        dir.clone(),
+        RobotId::new("bench")?,
+    );
     cc.camera_width = camera_width;
     cc.camera_height = camera_height;
     cc.force = true;

@@ -9,18 +9,18 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use bilat_schemas::SCHEMA_VERSION;
 use bilat_schemas::keys::RobotId;
 use bilat_schemas::msg::EpisodeMeta;
-use bilat_schemas::SCHEMA_VERSION;
-use bilat_sim::camera::{cup_cell_cameras, Renderer};
+use bilat_sim::camera::{Renderer, cup_cell_cameras};
 use bilat_sim::omx;
 use bilat_sim::operator::{GripIntent, Operator, OperatorParams, Phase};
 use bilat_sim::stages::{CupStages, STAGE_NAMES};
 use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
 
+use crate::EdgeError;
 use crate::controller::{BilateralConfig, BilateralController};
 use crate::recorder::{JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg};
-use crate::EdgeError;
 
 /// The tasks a cell can run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -89,7 +89,8 @@ impl CollectConfig {
 
     /// Checks everything that can be checked before any simulation runs.
     pub fn validate(&self) -> Result<GripIntent, EdgeError> {
-        let intent = GripIntent::from_instruction(&self.instruction).map_err(EdgeError::Instruction)?;
+        let intent =
+            GripIntent::from_instruction(&self.instruction).map_err(EdgeError::Instruction)?;
         if self.episodes == 0 {
             return Err(EdgeError::Config("--episodes must be at least 1".into()));
         }
@@ -120,7 +121,11 @@ impl CollectConfig {
     /// File of episode `i`.
     pub fn episode_path(&self, i: usize) -> PathBuf {
         let seed = self.seed + i as u64;
-        self.out.join(format!("{}-{}-seed{seed}.mcap", self.task.name(), slug(&self.instruction)))
+        self.out.join(format!(
+            "{}-{}-seed{seed}.mcap",
+            self.task.name(),
+            slug(&self.instruction)
+        ))
     }
 }
 
@@ -130,7 +135,10 @@ fn slug(text: &str) -> String {
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
         .collect();
-    s.split('-').filter(|w| !w.is_empty()).collect::<Vec<_>>().join("-")
+    s.split('-')
+        .filter(|w| !w.is_empty())
+        .collect::<Vec<_>>()
+        .join("-")
 }
 
 /// How one episode went.
@@ -188,7 +196,11 @@ pub fn run_episode(
     }
     let mut cell = CupStackingCell::new(seed);
     let spec = cell.spec().clone();
-    let mut controller = BilateralController::new(&cfg.controller, &omx::NOMINAL_INERTIA_KG_M2, omx::VISCOUS_FRICTION_NM_S)?;
+    let mut controller = BilateralController::new(
+        &cfg.controller,
+        &omx::NOMINAL_INERTIA_KG_M2,
+        omx::VISCOUS_FRICTION_NM_S,
+    )?;
     let mut operator = Operator::new(
         intent,
         &cell.layout(),
@@ -200,7 +212,10 @@ pub fn run_episode(
     .map_err(EdgeError::Sim)?;
     let cameras = cup_cell_cameras();
     let mut renderer = Renderer::new(&cell, cfg.camera_width, cfg.camera_height);
-    let recorder = Recorder::start(RecorderConfig::new(path, cfg.robot_id.clone(), spec.clone()), zenoh)?;
+    let recorder = Recorder::start(
+        RecorderConfig::new(path, cfg.robot_id.clone(), spec.clone()),
+        zenoh,
+    )?;
     let tap = recorder.tap();
     let wall = Instant::now();
 
@@ -218,8 +233,10 @@ pub fn run_episode(
         camera_names: cameras.iter().map(|c| c.name.clone()).collect(),
         camera_width: cfg.camera_width as u32,
         camera_height: cfg.camera_height as u32,
-        robot_spec_json: serde_json::to_string(&spec).map_err(|e| EdgeError::Config(e.to_string()))?,
-        controller_config_json: serde_json::to_string(&cfg.controller).map_err(|e| EdgeError::Config(e.to_string()))?,
+        robot_spec_json: serde_json::to_string(&spec)
+            .map_err(|e| EdgeError::Config(e.to_string()))?,
+        controller_config_json: serde_json::to_string(&cfg.controller)
+            .map_err(|e| EdgeError::Config(e.to_string()))?,
         stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
         stage_reached: vec![false; 3],
         stage_time_s: vec![f64::NAN; 3],
@@ -228,13 +245,24 @@ pub fn run_episode(
         grasp_start_s: f64::NAN,
         grasp_end_s: f64::NAN,
     };
-    tap.send(TapMsg::Meta { stamp_ns: 0, meta: Box::new(meta.clone()) })?;
-    tap.send(TapMsg::Instruction { stamp_ns: 0, text: cfg.instruction.clone() })?;
+    tap.send(TapMsg::Meta {
+        stamp_ns: 0,
+        meta: Box::new(meta.clone()),
+    })?;
+    tap.send(TapMsg::Instruction {
+        stamp_ns: 0,
+        text: cfg.instruction.clone(),
+    })?;
 
     let ticks_per_frame = (1.0 / (cfg.camera_rate_hz * cfg.controller.period_s)).round() as u64;
     let max_ticks = (cfg.max_duration_s / STEP_S) as u64;
     let mut stages = CupStages::default();
-    let (mut ql, mut vl, mut qf, mut vf) = ([0.0; ARM_DOF], [0.0; ARM_DOF], [0.0; ARM_DOF], [0.0; ARM_DOF]);
+    let (mut ql, mut vl, mut qf, mut vf) = (
+        [0.0; ARM_DOF],
+        [0.0; ARM_DOF],
+        [0.0; ARM_DOF],
+        [0.0; ARM_DOF],
+    );
     let mut done_since: Option<u64> = None;
     let mut fid = FidelityAcc::default();
     for tick in 0..max_ticks {
@@ -256,8 +284,16 @@ pub fn run_episode(
         let stamp_ns = tick * 1_000_000;
         tap.send(TapMsg::Joints {
             stamp_ns,
-            leader: JointSample::from_slices(&l.angle[..ARM_DOF], &l.velocity[..ARM_DOF], &l.torque[..ARM_DOF]),
-            follower: JointSample::from_slices(&f.angle[..ARM_DOF], &f.velocity[..ARM_DOF], &f.torque[..ARM_DOF]),
+            leader: JointSample::from_slices(
+                &l.angle[..ARM_DOF],
+                &l.velocity[..ARM_DOF],
+                &l.torque[..ARM_DOF],
+            ),
+            follower: JointSample::from_slices(
+                &f.angle[..ARM_DOF],
+                &f.velocity[..ARM_DOF],
+                &f.torque[..ARM_DOF],
+            ),
         })?;
         if tick % ticks_per_frame == 0 {
             for (k, cam) in cameras.iter().enumerate() {
@@ -274,7 +310,14 @@ pub fn run_episode(
         }
         let in_grasp = stages.grasp_start_s.is_some() && stages.grasp_end_s.is_none();
         let touching = cell.fingers_on_cup().iter().any(|b| *b);
-        fid.add(&l.angle, &f.angle, l.torque[4], f.torque[4], touching, in_grasp);
+        fid.add(
+            &l.angle,
+            &f.angle,
+            l.torque[4],
+            f.torque[4],
+            touching,
+            in_grasp,
+        );
 
         cell.step();
         stages.update(&cell);
@@ -296,10 +339,15 @@ pub fn run_episode(
     meta.success = stages.success();
     meta.finished = true;
     meta.duration_s = duration_s;
-    let grasp_end = stages.grasp_end_s.or(stages.grasp_start_s.map(|_| duration_s));
+    let grasp_end = stages
+        .grasp_end_s
+        .or(stages.grasp_start_s.map(|_| duration_s));
     meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
     meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
-    tap.send(TapMsg::Meta { stamp_ns: (duration_s * 1e9) as u64, meta: Box::new(meta) })?;
+    tap.send(TapMsg::Meta {
+        stamp_ns: (duration_s * 1e9) as u64,
+        meta: Box::new(meta),
+    })?;
     drop(tap);
     let recording = recorder.finish()?;
     Ok(EpisodeOutcome {
@@ -331,7 +379,15 @@ struct FidelityAcc {
 }
 
 impl FidelityAcc {
-    fn add(&mut self, ql: &[f64], qf: &[f64], tau_l5: f64, tau_f5: f64, touching: bool, in_grasp: bool) {
+    fn add(
+        &mut self,
+        ql: &[f64],
+        qf: &[f64],
+        tau_l5: f64,
+        tau_f5: f64,
+        touching: bool,
+        in_grasp: bool,
+    ) {
         for j in 0..4 {
             let e = ql[j] - qf[j];
             self.max_err = self.max_err.max(e.abs());
@@ -360,5 +416,8 @@ impl FidelityAcc {
 
 /// Creates the output folder, with an error that says what to do.
 pub fn prepare_out(out: &Path) -> Result<(), EdgeError> {
-    std::fs::create_dir_all(out).map_err(|source| EdgeError::Io { path: out.to_owned(), source })
+    std::fs::create_dir_all(out).map_err(|source| EdgeError::Io {
+        path: out.to_owned(),
+        source,
+    })
 }

@@ -79,10 +79,15 @@ impl Default for BilateralConfig {
 
 impl BilateralConfig {
     /// Rejects contradictory or unsafe settings with a message that names the field.
+    /// (Negated comparisons on purpose: NaN must be rejected too.)
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self, dof: usize) -> Result<(), EdgeError> {
         let bad = |m: String| Err(EdgeError::Config(m));
         if !(self.period_s > 0.0 && self.period_s <= 0.01) {
-            return bad(format!("period_s = {} s: must be in (0, 0.01]", self.period_s));
+            return bad(format!(
+                "period_s = {} s: must be in (0, 0.01]",
+                self.period_s
+            ));
         }
         let nyquist = std::f64::consts::PI / self.period_s;
         for (name, g) in [
@@ -102,7 +107,9 @@ impl BilateralConfig {
             ("force_gain", self.force_gain),
         ] {
             if !(g.is_finite() && g >= 0.0) {
-                return bad(format!("{name} = {g}: must be a finite, non-negative number"));
+                return bad(format!(
+                    "{name} = {g}: must be a finite, non-negative number"
+                ));
             }
         }
         if !self.nominal_inertia_kg_m2.is_empty() && self.nominal_inertia_kg_m2.len() != dof {
@@ -115,7 +122,9 @@ impl BilateralConfig {
             return bad("nominal_inertia_kg_m2: every value must be positive".to_owned());
         }
         if dof > MAX_JOINTS {
-            return bad(format!("{dof} joints per role: at most {MAX_JOINTS} are supported"));
+            return bad(format!(
+                "{dof} joints per role: at most {MAX_JOINTS} are supported"
+            ));
         }
         Ok(())
     }
@@ -129,7 +138,9 @@ struct LowPass {
 
 impl LowPass {
     fn new(cutoff_rad_s: f64, period_s: f64) -> Self {
-        Self { alpha: (-cutoff_rad_s * period_s).exp() }
+        Self {
+            alpha: (-cutoff_rad_s * period_s).exp(),
+        }
     }
 
     fn step(self, y: &mut f64, u: f64) {
@@ -222,10 +233,14 @@ impl ArmObserver {
             self.lp_v.step(&mut s.velocity[i], diff);
             self.last_angle[i] = angle[i];
             let jw = self.inertia[i] * s.velocity[i];
-            self.lp_dis.step(&mut self.dob_y[i], self.last_command[i] + jw * self.g_dis);
+            self.lp_dis
+                .step(&mut self.dob_y[i], self.last_command[i] + jw * self.g_dis);
             s.disturbance[i] = self.dob_y[i] - jw * self.g_dis;
             let model = gravity_nm[i] + self.friction * s.velocity[i];
-            self.lp_reac.step(&mut self.rfob_y[i], self.last_command[i] + jw * self.g_reac - model);
+            self.lp_reac.step(
+                &mut self.rfob_y[i],
+                self.last_command[i] + jw * self.g_reac - model,
+            );
             s.torque[i] = self.rfob_y[i] - jw * self.g_reac;
         }
         &self.state
@@ -267,10 +282,22 @@ pub struct Commands {
 impl BilateralController {
     /// A controller for arms with the given nominal inertia per joint [kg·m²] and modelled
     /// viscous friction [N·m·s/rad] (config values override both when set).
-    pub fn new(cfg: &BilateralConfig, model_inertia: &[f64], model_friction_nm_s: f64) -> Result<Self, EdgeError> {
+    pub fn new(
+        cfg: &BilateralConfig,
+        model_inertia: &[f64],
+        model_friction_nm_s: f64,
+    ) -> Result<Self, EdgeError> {
         cfg.validate(model_inertia.len())?;
-        let inertia_src = if cfg.nominal_inertia_kg_m2.is_empty() { model_inertia } else { &cfg.nominal_inertia_kg_m2 };
-        let friction = if cfg.viscous_friction_nm_s < 0.0 { model_friction_nm_s } else { cfg.viscous_friction_nm_s };
+        let inertia_src = if cfg.nominal_inertia_kg_m2.is_empty() {
+            model_inertia
+        } else {
+            &cfg.nominal_inertia_kg_m2
+        };
+        let friction = if cfg.viscous_friction_nm_s < 0.0 {
+            model_friction_nm_s
+        } else {
+            cfg.viscous_friction_nm_s
+        };
         let mut inertia = [1.0; MAX_JOINTS];
         inertia[..inertia_src.len()].copy_from_slice(inertia_src);
         Ok(Self {
@@ -289,11 +316,24 @@ impl BilateralController {
 
     /// One control period: observe both arms, compute the 4ch torques, remember them as the
     /// observers' input. `gravity_*` are the identified holding torques [N·m].
-    pub fn tick(&mut self, leader_angle: &[f64], follower_angle: &[f64], gravity_l: &[f64], gravity_f: &[f64]) -> Commands {
+    pub fn tick(
+        &mut self,
+        leader_angle: &[f64],
+        follower_angle: &[f64],
+        gravity_l: &[f64],
+        gravity_f: &[f64],
+    ) -> Commands {
         let l = *self.leader.observe(leader_angle, gravity_l);
         let f = *self.follower.observe(follower_angle, gravity_f);
-        let mut out = Commands { leader: [0.0; MAX_JOINTS], follower: [0.0; MAX_JOINTS] };
-        let (kp, kd, kf) = (self.cfg.position_gain_1_s2, self.cfg.velocity_gain_1_s, self.cfg.force_gain);
+        let mut out = Commands {
+            leader: [0.0; MAX_JOINTS],
+            follower: [0.0; MAX_JOINTS],
+        };
+        let (kp, kd, kf) = (
+            self.cfg.position_gain_1_s2,
+            self.cfg.velocity_gain_1_s,
+            self.cfg.force_gain,
+        );
         for i in 0..self.n {
             let half_j = 0.5 * self.inertia[i];
             let pos = kp * (f.angle[i] - l.angle[i]) + kd * (f.velocity[i] - l.velocity[i]);
@@ -311,28 +351,50 @@ impl BilateralController {
 mod tests {
     use super::*;
 
-    /// A constant external torque on a free inertia: the RFOB converges to it with the
-    /// observer's first-order response (63 % after 1/g).
+    /// A joint squeezing a rigid object (the grasp): the motor commands 0.2 N·m, the object
+    /// pushes back with the same, the joint does not move. The RFOB converges to 0.2 N·m with
+    /// the observer's first-order response: 1 − e^{−1} ≈ 63 % after 1/g = 10 ms.
     #[test]
     fn rfob_step_response_is_first_order() {
-        let cfg = BilateralConfig { rfob_cutoff_rad_s: 100.0, dob_cutoff_rad_s: 100.0, ..BilateralConfig::default() };
+        let cfg = BilateralConfig {
+            rfob_cutoff_rad_s: 100.0,
+            dob_cutoff_rad_s: 100.0,
+            ..BilateralConfig::default()
+        };
+        let mut obs = ArmObserver::new(&cfg, &[0.01], 0.0);
+        let mut estimates = Vec::new();
+        for _ in 0..100 {
+            estimates.push(obs.observe(&[0.3], &[0.0]).torque[0]);
+            obs.commanded(&[0.2]);
+        }
+        // estimates[k] has seen k samples of the step.
+        let at_tau = estimates[10] / 0.2;
+        assert!((at_tau - (1.0 - (-1.0_f64).exp())).abs() < 0.03, "{at_tau}");
+        assert!(
+            (estimates[99] / 0.2 - 1.0).abs() < 1e-3,
+            "{}",
+            estimates[99]
+        );
+    }
+
+    /// A free inertia pushed by a constant load: the estimate follows it (the velocity lag of
+    /// pseudo-differentiation leaves a small bias while the joint keeps accelerating).
+    #[test]
+    fn rfob_tracks_a_load_on_a_moving_joint() {
+        let cfg = BilateralConfig::default();
         let j = 0.01;
         let mut obs = ArmObserver::new(&cfg, &[j], 0.0);
         let (mut theta, mut omega) = (0.0_f64, 0.0_f64);
-        let load = 0.2; // N·m, opposing (as a load: J θ̈ = τ_cmd − load)
-        let mut estimates = Vec::new();
-        for _ in 0..100 {
-            let s = obs.observe(&[theta], &[0.0]);
-            estimates.push(s.torque[0]);
+        let load = 0.2;
+        let mut last = 0.0;
+        for _ in 0..200 {
+            last = obs.observe(&[theta], &[0.0]).torque[0];
             obs.commanded(&[0.0]);
-            let acc = (0.0 - load) / j;
-            omega += acc * cfg.period_s;
+            omega += -load / j * cfg.period_s;
             theta += omega * cfg.period_s;
         }
-        // After 10 ms = 1/g: ~63 % (a sample or two of lag from the backward difference).
-        let at_tau = estimates[11] / load;
-        assert!((0.55..0.70).contains(&at_tau), "{at_tau}");
-        assert!((estimates[99] / load - 1.0).abs() < 0.02, "{}", estimates[99]);
+        // Bias ≈ load·g·(T/2 + 1/g_v) while accelerating: ~15 % at the default cut-offs.
+        assert!((last / load - 1.0).abs() < 0.2, "{last}");
     }
 
     /// DOB compensation makes a plant with an unknown constant disturbance follow an
@@ -357,10 +419,19 @@ mod tests {
 
     #[test]
     fn validate_rejects_cutoff_above_nyquist_and_wrong_lengths() {
-        let cfg = BilateralConfig { dob_cutoff_rad_s: 5000.0, ..BilateralConfig::default() };
+        let cfg = BilateralConfig {
+            dob_cutoff_rad_s: 5000.0,
+            ..BilateralConfig::default()
+        };
         let e = cfg.validate(5).expect_err("above nyquist").to_string();
-        assert!(e.contains("dob_cutoff_rad_s") && e.contains("Nyquist"), "{e}");
-        let cfg = BilateralConfig { nominal_inertia_kg_m2: vec![0.1; 3], ..BilateralConfig::default() };
+        assert!(
+            e.contains("dob_cutoff_rad_s") && e.contains("Nyquist"),
+            "{e}"
+        );
+        let cfg = BilateralConfig {
+            nominal_inertia_kg_m2: vec![0.1; 3],
+            ..BilateralConfig::default()
+        };
         assert!(cfg.validate(5).is_err());
         assert!(BilateralConfig::default().validate(5).is_ok());
     }

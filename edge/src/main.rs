@@ -4,11 +4,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context as _;
-use bilat_edge::collect::{prepare_out, run_episode, CollectConfig, Task};
+use bilat_edge::collect::{CollectConfig, Task, prepare_out, run_episode};
 use bilat_edge::controller::BilateralConfig;
 use bilat_edge::inspect::inspect;
-use bilat_schemas::keys::{edge_liveliness, RobotId};
-use bilat_schemas::net::{open_session, NetArgs};
+use bilat_schemas::keys::{RobotId, edge_liveliness};
+use bilat_schemas::net::{NetArgs, open_session};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use zenoh::Wait as _;
@@ -84,7 +84,9 @@ enum Command {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match run(Cli::parse()) {
@@ -120,26 +122,39 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.camera_height = camera_height;
             cfg.force = force;
             if let Some(path) = controller_config {
-                let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-                cfg.controller = toml::from_str::<BilateralConfig>(&text)
-                    .with_context(|| format!("{} is not a valid bilateral controller config", path.display()))?;
+                let text = std::fs::read_to_string(&path)
+                    .with_context(|| format!("cannot read {}", path.display()))?;
+                cfg.controller = toml::from_str::<BilateralConfig>(&text).with_context(|| {
+                    format!(
+                        "{} is not a valid bilateral controller config",
+                        path.display()
+                    )
+                })?;
             }
             let intent = cfg.validate()?;
             prepare_out(&cfg.out)?;
-            let session = if no_zenoh { None } else { Some(open_session(&net)?) };
+            let session = if no_zenoh {
+                None
+            } else {
+                Some(open_session(&net)?)
+            };
             let _token = match &session {
                 Some(s) => Some(
                     s.liveliness()
                         .declare_token(edge_liveliness(&robot_id))
                         .wait()
-                        .map_err(|e| anyhow::anyhow!("cannot declare the edge liveliness token: {e}"))?,
+                        .map_err(|e| {
+                            anyhow::anyhow!("cannot declare the edge liveliness token: {e}")
+                        })?,
                 ),
                 None => None,
             };
             let bar = ProgressBar::new(episodes as u64);
             bar.set_style(
-                ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}")
-                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                ProgressStyle::with_template(
+                    "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} episodes  {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
             );
             let mut outcomes = Vec::new();
             for i in 0..episodes {
@@ -149,7 +164,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 };
                 let o = run_episode(&cfg, intent, i, session.clone(), &progress)?;
                 bar.inc(1);
-                bar.println(format!(
+                let line = format!(
                     "{}  seed {}  {}  {}  ({:.1} s sim in {:.1} s, {:.0}× real time)",
                     o.recording.path.display(),
                     o.seed,
@@ -158,12 +173,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     o.duration_s,
                     o.wall_s,
                     o.duration_s / o.wall_s.max(1e-9)
-                ));
+                );
+                if bar.is_hidden() {
+                    println!("{line}");
+                } else {
+                    bar.println(line);
+                }
                 outcomes.push(o);
             }
             bar.finish_and_clear();
             let ok = outcomes.iter().filter(|o| o.success).count();
-            println!("{ok}/{} episodes stacked the cup; files in {}", outcomes.len(), cfg.out.display());
+            println!(
+                "{ok}/{} episodes stacked the cup; files in {}",
+                outcomes.len(),
+                cfg.out.display()
+            );
             Ok(())
         }
         Command::Inspect { file, json } => {
@@ -175,7 +199,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Bench { camera_width, camera_height } => bilat_edge::bench::run(camera_width, camera_height),
+        Command::Bench {
+            camera_width,
+            camera_height,
+        } => bilat_edge::bench::run(camera_width, camera_height),
     }
 }
 

@@ -499,6 +499,9 @@ impl Sink {
             .profile("ros2")
             .library(concat!("bilat-edge ", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
+            // Compress on the recorder thread itself: zstd's own workers (default: one per
+            // core) would be unnamed threads competing with the simulation on small machines.
+            .compression_threads(0)
             .chunk_size(Some(cfg.chunk_size_bytes));
         let mut mcap = options
             .create(BufWriter::new(file))

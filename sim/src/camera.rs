@@ -44,17 +44,26 @@ pub fn cup_cell_cameras() -> Vec<Camera> {
     vec![
         Camera {
             name: "overhead".into(),
-            mount: Mount::World { eye: [0.2, 0.0, 0.62], target: [0.2, 0.0, 0.0] },
+            mount: Mount::World {
+                eye: [0.2, 0.0, 0.62],
+                target: [0.2, 0.0, 0.0],
+            },
             fov_rad: 1.0,
         },
         Camera {
             name: "side".into(),
-            mount: Mount::World { eye: [0.62, -0.05, 0.30], target: [0.18, 0.0, 0.05] },
+            mount: Mount::World {
+                eye: [0.62, -0.05, 0.30],
+                target: [0.18, 0.0, 0.05],
+            },
             fov_rad: 1.0,
         },
         Camera {
             name: "gripper".into(),
-            mount: Mount::Wrist { eye: [0.02, 0.0, 0.05], target: [0.16, 0.0, -0.01] },
+            mount: Mount::Wrist {
+                eye: [0.02, 0.0, 0.05],
+                target: [0.16, 0.0, -0.01],
+            },
             fov_rad: 1.4,
         },
     ]
@@ -81,18 +90,33 @@ impl Renderer {
     pub fn new(cell: &CupStackingCell, width: usize, height: usize) -> Self {
         let mut meshes = Vec::new();
         for d in cell.drawables() {
-            let Some(c) = cell.colliders().get(d.collider) else { continue };
+            let Some(c) = cell.colliders().get(d.collider) else {
+                continue;
+            };
             let shape = c.shape();
             let mesh = if let Some(b) = shape.as_cuboid() {
                 Some(b.to_trimesh())
             } else {
-                shape.as_convex_polyhedron().map(ConvexPolyhedron::to_trimesh)
+                shape
+                    .as_convex_polyhedron()
+                    .map(ConvexPolyhedron::to_trimesh)
             };
             if let Some((vertices, triangles)) = mesh {
-                meshes.push(Mesh { collider: d.collider, vertices, triangles, rgb: d.rgb });
+                meshes.push(Mesh {
+                    collider: d.collider,
+                    vertices,
+                    triangles,
+                    rgb: d.rgb,
+                });
             }
         }
-        Self { width, height, meshes, depth: vec![f32::INFINITY; width * height], world_vertices: Vec::with_capacity(64) }
+        Self {
+            width,
+            height,
+            meshes,
+            depth: vec![f32::INFINITY; width * height],
+            world_vertices: Vec::with_capacity(64),
+        }
     }
 
     /// Frame size (width, height).
@@ -118,21 +142,31 @@ impl Renderer {
             Mount::World { eye, target } => (Vector::from(eye), Vector::from(target)),
             Mount::Wrist { eye, target } => {
                 let p = cell.follower_wrist_pose();
-                (p.transform_point(Vector::from(eye)), p.transform_point(Vector::from(target)))
+                (
+                    p.transform_point(Vector::from(eye)),
+                    p.transform_point(Vector::from(target)),
+                )
             }
         };
         let forward = (target - eye).normalize();
-        let up_hint = if forward.z.abs() > 0.95 { Vector::X } else { Vector::Z };
+        let up_hint = if forward.z.abs() > 0.95 {
+            Vector::X
+        } else {
+            Vector::Z
+        };
         let right = forward.cross(up_hint).normalize();
         let up = right.cross(forward);
         let focal = (w as f32 / 2.0) / (camera.fov_rad / 2.0).tan();
         let light = Vector::new(0.3, -0.4, 1.0).normalize();
         let near = 0.01_f32;
         for m in &self.meshes {
-            let Some(c) = cell.colliders().get(m.collider) else { continue };
+            let Some(c) = cell.colliders().get(m.collider) else {
+                continue;
+            };
             let pose = c.position();
             self.world_vertices.clear();
-            self.world_vertices.extend(m.vertices.iter().map(|v| pose.transform_point(*v)));
+            self.world_vertices
+                .extend(m.vertices.iter().map(|v| pose.transform_point(*v)));
             for t in &m.triangles {
                 let p = [0, 1, 2].map(|k| self.world_vertices[t[k] as usize]);
                 let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
@@ -147,7 +181,11 @@ impl Renderer {
                         behind = true;
                         break;
                     }
-                    screen[k] = (w as f32 / 2.0 + d.dot(right) / z * focal, h as f32 / 2.0 - d.dot(up) / z * focal, z);
+                    screen[k] = (
+                        w as f32 / 2.0 + d.dot(right) / z * focal,
+                        h as f32 / 2.0 - d.dot(up) / z * focal,
+                        z,
+                    );
                 }
                 if !behind {
                     fill_triangle(&screen, col, w, h, &mut self.depth, rgb);
@@ -157,15 +195,42 @@ impl Renderer {
     }
 }
 
-fn fill_triangle(s: &[(f32, f32, f32); 3], col: Rgb, w: usize, h: usize, depth: &mut [f32], rgb: &mut [u8]) {
+fn fill_triangle(
+    s: &[(f32, f32, f32); 3],
+    col: Rgb,
+    w: usize,
+    h: usize,
+    depth: &mut [f32],
+    rgb: &mut [u8],
+) {
     let area = (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[1].1 - s[0].1) * (s[2].0 - s[0].0);
     if area.abs() < 1e-9 {
         return;
     }
-    let min_x = s.iter().map(|p| p.0).fold(f32::INFINITY, f32::min).floor().max(0.0) as usize;
-    let max_x = s.iter().map(|p| p.0).fold(f32::NEG_INFINITY, f32::max).ceil().min(w as f32 - 1.0);
-    let min_y = s.iter().map(|p| p.1).fold(f32::INFINITY, f32::min).floor().max(0.0) as usize;
-    let max_y = s.iter().map(|p| p.1).fold(f32::NEG_INFINITY, f32::max).ceil().min(h as f32 - 1.0);
+    let min_x = s
+        .iter()
+        .map(|p| p.0)
+        .fold(f32::INFINITY, f32::min)
+        .floor()
+        .max(0.0) as usize;
+    let max_x = s
+        .iter()
+        .map(|p| p.0)
+        .fold(f32::NEG_INFINITY, f32::max)
+        .ceil()
+        .min(w as f32 - 1.0);
+    let min_y = s
+        .iter()
+        .map(|p| p.1)
+        .fold(f32::INFINITY, f32::min)
+        .floor()
+        .max(0.0) as usize;
+    let max_y = s
+        .iter()
+        .map(|p| p.1)
+        .fold(f32::NEG_INFINITY, f32::max)
+        .ceil()
+        .min(h as f32 - 1.0);
     if max_x < 0.0 || max_y < 0.0 {
         return;
     }
@@ -204,8 +269,12 @@ mod tests {
             let mut r = Renderer::new(&cell, 64, 64);
             let mut img = vec![0u8; 64 * 64 * 3];
             r.render(&cell, &cams[0], &mut img);
-            let white: Vec<usize> = (0..64 * 64).filter(|i| img[3 * i] > 200 && img[3 * i + 1] > 200 && img[3 * i + 2] > 200).collect();
-            let red = (0..64 * 64).filter(|i| img[3 * i] > 150 && img[3 * i + 1] < 90).count();
+            let white: Vec<usize> = (0..64 * 64)
+                .filter(|i| img[3 * i] > 200 && img[3 * i + 1] > 200 && img[3 * i + 2] > 200)
+                .collect();
+            let red = (0..64 * 64)
+                .filter(|i| img[3 * i] > 150 && img[3 * i + 1] < 90)
+                .count();
             (white, red)
         };
         let (w1, red) = count(1);

@@ -11,8 +11,8 @@
 //! ```
 #![warn(missing_docs)]
 
-pub mod omx;
-pub mod world;
 pub mod camera;
+pub mod omx;
 pub mod operator;
 pub mod stages;
+pub mod world;

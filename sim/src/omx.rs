@@ -105,7 +105,9 @@ pub fn gravity_torque_nm(q: &[f64; 4], gravity_m_s2: f64) -> [f64; 4] {
         let mut t = 0.0;
         for link in j..4 {
             // Torque of the weight about the joint axis; the motor holds it with the opposite.
-            t -= (coms[link] - joints[j]).cross(&weight(masses[link])).dot(&pitch_axis);
+            t -= (coms[link] - joints[j])
+                .cross(&weight(masses[link]))
+                .dot(&pitch_axis);
         }
         tau[j] = t;
     }
@@ -142,7 +144,11 @@ mod tests {
 
     #[test]
     fn ik_inverts_fk() {
-        for &(x, y, z, p) in &[(0.25, 0.1, 0.04, 0.0), (0.2, -0.12, 0.13, 0.2), (0.28, 0.0, 0.1, 0.0)] {
+        for &(x, y, z, p) in &[
+            (0.25, 0.1, 0.04, 0.0),
+            (0.2, -0.12, 0.13, 0.2),
+            (0.28, 0.0, 0.1, 0.0),
+        ] {
             let t = Vector3::new(x, y, z);
             let q = inverse_kinematics(&t, p).expect("reachable");
             let e = grip_centre_m(&q);
@@ -154,7 +160,10 @@ mod tests {
     #[test]
     fn zero_pose_matches_urdf_offsets() {
         let (j, _) = forward_kinematics(&[0.0; 4]);
-        assert!((j[4] - Vector3::new(0.012 + 0.024 + 0.124 + 0.126, 0.0, 0.0765 + 0.128)).norm() < 1e-12);
+        assert!(
+            (j[4] - Vector3::new(0.012 + 0.024 + 0.124 + 0.126, 0.0, 0.0765 + 0.128)).norm()
+                < 1e-12
+        );
     }
 
     #[test]

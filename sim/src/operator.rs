@@ -31,14 +31,19 @@ pub enum GripIntent {
 /// Words the operator understands, by intent.
 pub const SOFT_WORDS: &[&str] = &["softly", "soft", "gently", "gentle", "lightly", "light"];
 /// Words the operator understands for a strong grip.
-pub const STRONG_WORDS: &[&str] = &["strongly", "strong", "firmly", "firm", "tightly", "tight", "hard"];
+pub const STRONG_WORDS: &[&str] = &[
+    "strongly", "strong", "firmly", "firm", "tightly", "tight", "hard",
+];
 
 impl GripIntent {
     /// Reads the intended grip from an instruction, e.g. "softly grasp the cup". Unknown or
     /// contradictory wording is an error that lists what is understood.
     pub fn from_instruction(text: &str) -> Result<Self, String> {
         let lower = text.to_lowercase();
-        let words: Vec<&str> = lower.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).collect();
+        let words: Vec<&str> = lower
+            .split(|c: char| !c.is_alphanumeric())
+            .filter(|w| !w.is_empty())
+            .collect();
         let soft = words.iter().any(|w| SOFT_WORDS.contains(w));
         let strong = words.iter().any(|w| STRONG_WORDS.contains(w));
         match (soft, strong) {
@@ -76,12 +81,17 @@ impl Default for OperatorParams {
             hand_bandwidth_rad_s: 12.0,
             hand_damping_ratio: 0.9,
             soft_grip_nm: (0.018, 0.032),
-            strong_grip_nm: (0.160, 0.185),
+            strong_grip_nm: (0.168, 0.186),
             tremor_rad: 0.001,
             grip_tremor: 0.03,
         }
     }
 }
+
+/// Speed at which the operator closes the gripper in free space [rad/s of Joint5].
+pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
+/// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
+pub const CLOSE_GAIN_NM_S: f64 = 0.05;
 
 /// Script phases, in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -129,6 +139,8 @@ pub struct Operator {
     tremor_phase: [f64; 5],
     tremor_hz: [f64; 5],
     stall_s: f64,
+    /// The fingers have been felt to meet the cup: squeeze with the intended grip from now on.
+    contact_felt: bool,
 }
 
 fn min_jerk(s: f64) -> f64 {
@@ -156,27 +168,58 @@ impl Operator {
         let w = params.hand_bandwidth_rad_s;
         let kf = force_gain.max(1e-3);
         let stiffness = std::array::from_fn(|j| w * w * 2.0 * inertia[j] / kf);
-        let damping = std::array::from_fn(|j| 2.0 * params.hand_damping_ratio * w * 2.0 * inertia[j] / kf);
+        let damping =
+            std::array::from_fn(|j| 2.0 * params.hand_damping_ratio * w * 2.0 * inertia[j] / kf);
         let gw = 2.0 * w;
         let gripper_k = gw * gw * 2.0 * inertia[4] / kf;
         let gripper_d = 2.0 * gw * 2.0 * inertia[4] / kf;
 
-        let mut jitter = |m: f64| Vector3::new(rng.random_range(-m..m), rng.random_range(-m..m), rng.random_range(-m..m) * 0.3);
+        let mut jitter = |m: f64| {
+            Vector3::new(
+                rng.random_range(-m..m),
+                rng.random_range(-m..m),
+                rng.random_range(-m..m) * 0.3,
+            )
+        };
         let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
         let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
         let place = Vector3::new(layout.place_m[0], layout.place_m[1], 0.0);
         let place_radial = place.normalize();
         let rest_z = crate::world::BASE_CUP_HEIGHT_M + 0.045;
         let pts: Vec<(Phase, Vector3<f64>, f64)> = vec![
-            (Phase::Reach, cup - 0.08 * radial + Vector3::new(0.0, 0.0, 0.07) + jitter(0.01), 1.3),
+            (
+                Phase::Reach,
+                cup - 0.08 * radial + Vector3::new(0.0, 0.0, 0.07) + jitter(0.01),
+                1.3,
+            ),
             (Phase::PreGrasp, cup - 0.075 * radial + jitter(0.004), 0.9),
             (Phase::Approach, cup + 0.002 * radial, 0.9),
             (Phase::Close, cup + 0.002 * radial, 0.6),
-            (Phase::Lift, cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005), 1.0),
-            (Phase::Carry, place + Vector3::new(0.0, 0.0, rest_z + 0.025), 1.6),
-            (Phase::Lower, place + Vector3::new(0.0, 0.0, rest_z + 0.001), 0.9),
-            (Phase::Release, place + Vector3::new(0.0, 0.0, rest_z + 0.001), 0.5),
-            (Phase::Retreat, place - 0.08 * place_radial + Vector3::new(0.0, 0.0, rest_z + 0.02), 0.9),
+            (
+                Phase::Lift,
+                cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005),
+                1.0,
+            ),
+            (
+                Phase::Carry,
+                place + Vector3::new(0.0, 0.0, rest_z + 0.025),
+                1.6,
+            ),
+            (
+                Phase::Lower,
+                place + Vector3::new(0.0, 0.0, rest_z + 0.001),
+                0.9,
+            ),
+            (
+                Phase::Release,
+                place + Vector3::new(0.0, 0.0, rest_z + 0.001),
+                0.5,
+            ),
+            (
+                Phase::Retreat,
+                place - 0.08 * place_radial + Vector3::new(0.0, 0.0, rest_z + 0.02),
+                0.9,
+            ),
             (Phase::Home, Vector3::new(0.2, 0.0, 0.17), 1.0),
         ];
         let mut waypoints = vec![(Phase::Settle, [0.0; 4], 0.3)];
@@ -203,6 +246,7 @@ impl Operator {
             tremor_phase,
             tremor_hz,
             stall_s: 0.0,
+            contact_felt: false,
         })
     }
 
@@ -218,12 +262,20 @@ impl Operator {
 
     /// Current phase.
     pub fn phase(&self) -> Phase {
-        self.waypoints.get(self.phase_index).map_or(Phase::Done, |w| w.0)
+        self.waypoints
+            .get(self.phase_index)
+            .map_or(Phase::Done, |w| w.0)
     }
 
     /// Hand torques on the leader [N·m] for this tick, from what the operator sees and feels:
     /// the leader's angles and velocities.
-    pub fn hand_torque(&mut self, t_s: f64, angle: &[f64; ARM_DOF], velocity: &[f64; ARM_DOF], dt_s: f64) -> [f64; ARM_DOF] {
+    pub fn hand_torque(
+        &mut self,
+        t_s: f64,
+        angle: &[f64; ARM_DOF],
+        velocity: &[f64; ARM_DOF],
+        dt_s: f64,
+    ) -> [f64; ARM_DOF] {
         let mut out = [0.0; ARM_DOF];
         let Some(&(phase, goal, duration)) = self.waypoints.get(self.phase_index) else {
             // Done: hold the home pose, gripper open.
@@ -236,16 +288,34 @@ impl Operator {
         };
         let s = min_jerk((t_s - self.phase_start_s) / duration);
         for j in 0..4 {
-            let tremor = self.params.tremor_rad * (std::f64::consts::TAU * self.tremor_hz[j] * t_s + self.tremor_phase[j]).sin();
+            let tremor = self.params.tremor_rad
+                * (std::f64::consts::TAU * self.tremor_hz[j] * t_s + self.tremor_phase[j]).sin();
             let qd = self.from[j] + s * (goal[j] - self.from[j]) + tremor;
             out[j] = self.stiffness[j] * (qd - angle[j]) - self.damping[j] * velocity[j];
         }
-        let squeezing = matches!(phase, Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower);
+        let squeezing = matches!(
+            phase,
+            Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower
+        );
         out[4] = if squeezing {
-            let tremor = 1.0 + self.params.grip_tremor * (std::f64::consts::TAU * self.tremor_hz[4] * t_s + self.tremor_phase[4]).sin();
-            let push = self.gripper_k * (4.5 - angle[4]) - self.gripper_d * velocity[4];
+            let tremor = 1.0
+                + self.params.grip_tremor
+                    * (std::f64::consts::TAU * self.tremor_hz[4] * t_s + self.tremor_phase[4])
+                        .sin();
+            // Close at a steady finger speed (velocity-controlled hand), never pushing harder
+            // than the intended grip: on contact the fingers stop and the squeeze settles at
+            // the intended torque.
+            if angle[4] > omx::GRIPPER_OPEN_RAD + 1.0 && velocity[4] < 0.2 {
+                self.contact_felt = true;
+            }
+            let push = if self.contact_felt {
+                f64::INFINITY
+            } else {
+                CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity[4])
+            };
             push.min(self.grip_nm * tremor)
         } else {
+            self.contact_felt = false;
             self.gripper_open(angle[4], velocity[4])
         };
         // Phase transitions: timed, except closing (until the grip is felt to settle) and
@@ -279,8 +349,14 @@ mod tests {
 
     #[test]
     fn instructions_map_to_intent_and_unknown_wording_is_explained() {
-        assert_eq!(GripIntent::from_instruction("softly grasp the cup"), Ok(GripIntent::Soft));
-        assert_eq!(GripIntent::from_instruction("Strongly grasp the cup."), Ok(GripIntent::Strong));
+        assert_eq!(
+            GripIntent::from_instruction("softly grasp the cup"),
+            Ok(GripIntent::Soft)
+        );
+        assert_eq!(
+            GripIntent::from_instruction("Strongly grasp the cup."),
+            Ok(GripIntent::Strong)
+        );
         let e = GripIntent::from_instruction("grasp the cup").expect_err("no grip word");
         assert!(e.contains("softly") && e.contains("strongly"), "{e}");
         assert!(GripIntent::from_instruction("softly and firmly").is_err());
@@ -290,9 +366,33 @@ mod tests {
     fn grip_targets_vary_per_seed_within_the_intent_range() {
         let layout = CupLayout::from_seed(1);
         let j = omx::NOMINAL_INERTIA_KG_M2;
-        let a = Operator::new(GripIntent::Soft, &layout, 1, OperatorParams::default(), &j, 1.0).expect("plan");
-        let b = Operator::new(GripIntent::Soft, &layout, 2, OperatorParams::default(), &j, 1.0).expect("plan");
-        let s = Operator::new(GripIntent::Strong, &layout, 1, OperatorParams::default(), &j, 1.0).expect("plan");
+        let a = Operator::new(
+            GripIntent::Soft,
+            &layout,
+            1,
+            OperatorParams::default(),
+            &j,
+            1.0,
+        )
+        .expect("plan");
+        let b = Operator::new(
+            GripIntent::Soft,
+            &layout,
+            2,
+            OperatorParams::default(),
+            &j,
+            1.0,
+        )
+        .expect("plan");
+        let s = Operator::new(
+            GripIntent::Strong,
+            &layout,
+            1,
+            OperatorParams::default(),
+            &j,
+            1.0,
+        )
+        .expect("plan");
         assert_ne!(a.grip_target_nm(), b.grip_target_nm());
         assert!(a.grip_target_nm() < 0.05 && s.grip_target_nm() > 0.15);
     }

@@ -13,6 +13,9 @@ pub const ABOVE_TOLERANCE_M: f64 = 0.015;
 /// starts there.
 pub const GRASP_SETTLE_S: f64 = 0.25;
 
+/// Normal force per finger above which the cup counts as gripped [N].
+pub const GRIP_FORCE_N: f64 = 0.5;
+
 /// Stage tracker, updated every step.
 #[derive(Debug, Clone, Default)]
 pub struct CupStages {
@@ -31,7 +34,10 @@ impl CupStages {
     pub fn update(&mut self, cell: &CupStackingCell) {
         let t = cell.time_s();
         let fingers = cell.fingers_on_cup();
-        let gripped = fingers[0] && fingers[1];
+        let forces = cell.finger_forces_n();
+        // A grip: both fingers on the cup, each pressing with more than GRIP_FORCE_N.
+        let gripped =
+            fingers[0] && fingers[1] && forces[0] > GRIP_FORCE_N && forces[1] > GRIP_FORCE_N;
         let cup = cell.cup_centre_m();
         let bottom_z = cup.z - CUP_HEIGHT_M / 2.0;
         let place = cell.layout().place_m;
@@ -60,7 +66,8 @@ impl CupStages {
             self.reached_s[1] = Some(t);
         }
         let on_both = cell.cup_on_base_cups();
-        let resting = !fingers[0] && !fingers[1]
+        let resting = !fingers[0]
+            && !fingers[1]
             && on_both[0]
             && on_both[1]
             && cell.cup_speed_m_s() < 0.02

@@ -93,7 +93,10 @@ impl CupLayout {
         pick[1] += rng.random_range(-0.015..0.015);
         place[0] += rng.random_range(-0.01..0.01);
         place[1] += rng.random_range(-0.01..0.01);
-        Self { pick_m: pick, place_m: place }
+        Self {
+            pick_m: pick,
+            place_m: place,
+        }
     }
 }
 
@@ -167,24 +170,34 @@ impl CupStackingCell {
 
         let mut drawables = Vec::new();
         // Table: top surface at z = 0.
-        let table = world.bodies.insert(RigidBodyBuilder::fixed().translation(v3(0.2, 0.0, -0.01)));
+        let table = world
+            .bodies
+            .insert(RigidBodyBuilder::fixed().translation(v3(0.2, 0.0, -0.01)));
         let h = world.colliders.insert_with_parent(
             ColliderBuilder::cuboid(0.35, 0.4, 0.01).friction(0.6),
             table,
             &mut world.bodies,
         );
-        drawables.push(Drawable { collider: h, rgb: [150, 120, 90] });
+        drawables.push(Drawable {
+            collider: h,
+            rgb: [150, 120, 90],
+        });
 
         let follower = build_arm(&mut world, true, &mut drawables);
         let leader = build_arm(&mut world, false, &mut drawables);
 
         // Cup to pick: two halves, grip axis = the tangent at its bearing from the robot base.
         let yaw = layout.pick_m[1].atan2(layout.pick_m[0]);
-        let rot = Rotation::from_rotation_z((yaw + std::f64::consts::FRAC_PI_2) as f32);
+        // Cup-local +y (the compliant axis) = the tangent (−sin yaw, cos yaw), across the grip.
+        let rot = Rotation::from_rotation_z(yaw as f32);
         // Tangent direction (left of the approach), in world: the cup-local +y after `rot`.
         let mut cup = [RigidBodyHandle::invalid(); 2];
         let mut cup_colliders = [ColliderHandle::invalid(); 2];
-        let centre = v3(layout.pick_m[0], layout.pick_m[1], CUP_HEIGHT_M / 2.0 + 1e-4);
+        let centre = v3(
+            layout.pick_m[0],
+            layout.pick_m[1],
+            CUP_HEIGHT_M / 2.0 + 1e-4,
+        );
         for (i, sign) in [1.0_f32, -1.0].into_iter().enumerate() {
             // Both halves share the cup's orientation; half 0 is the +y shell, half 1 the −y
             // shell (cup-local y is the grip axis).
@@ -203,14 +216,23 @@ impl CupStackingCell {
                 .translation(Vector::new(0.0, sign * q, 0.0))
                 // The halves slide through each other's faces: only the wall spring joins them.
                 .collision_groups(if i == 0 {
-                    InteractionGroups::all().with_memberships(Group::GROUP_2).with_filter(!Group::GROUP_3)
+                    InteractionGroups::all()
+                        .with_memberships(Group::GROUP_2)
+                        .with_filter(!Group::GROUP_3)
                 } else {
-                    InteractionGroups::all().with_memberships(Group::GROUP_3).with_filter(!Group::GROUP_2)
+                    InteractionGroups::all()
+                        .with_memberships(Group::GROUP_3)
+                        .with_filter(!Group::GROUP_2)
                 })
                 .density(0.0)
                 .friction(0.9);
-            let c = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
-            drawables.push(Drawable { collider: c, rgb: [235, 235, 240] });
+            let c = world
+                .colliders
+                .insert_with_parent(collider, body, &mut world.bodies);
+            drawables.push(Drawable {
+                collider: c,
+                rgb: [235, 235, 240],
+            });
             cup[i] = body;
             cup_colliders[i] = c;
         }
@@ -220,7 +242,11 @@ impl CupStackingCell {
             .local_anchor2(Vector::ZERO)
             .limits([-0.012, 0.012])
             .motor_model(MotorModel::ForceBased)
-            .motor_position(0.0, CUP_WALL_STIFFNESS_N_M as f32, CUP_WALL_DAMPING_N_S_M as f32)
+            .motor_position(
+                0.0,
+                CUP_WALL_STIFFNESS_N_M as f32,
+                CUP_WALL_DAMPING_N_S_M as f32,
+            )
             .contacts_enabled(false);
         world.impulse_joints.insert(cup[0], cup[1], joint, true);
 
@@ -234,14 +260,21 @@ impl CupStackingCell {
                 layout.place_m[1] + s * BASE_CUP_OFFSET_M * tangent[1],
                 BASE_CUP_HEIGHT_M / 2.0,
             );
-            let body = world.bodies.insert(RigidBodyBuilder::fixed().translation(pos));
+            let body = world
+                .bodies
+                .insert(RigidBodyBuilder::fixed().translation(pos));
             let pts = prism_points(BASE_CUP_RADIUS_M, BASE_CUP_HEIGHT_M, 12, false);
             let c = world.colliders.insert_with_parent(
-                ColliderBuilder::convex_hull(&pts).expect("base cup hull").friction(0.8),
+                ColliderBuilder::convex_hull(&pts)
+                    .expect("base cup hull")
+                    .friction(0.8),
                 body,
                 &mut world.bodies,
             );
-            drawables.push(Drawable { collider: c, rgb: [200, 60, 50] });
+            drawables.push(Drawable {
+                collider: c,
+                rgb: [200, 60, 50],
+            });
             base_cups[i] = c;
         }
 
@@ -265,11 +298,20 @@ impl CupStackingCell {
     /// the fingers. Must run before the first step (DOF indices shift when roots collapse).
     fn finish_multibodies(&mut self) {
         for arm in [&self.leader, &self.follower] {
-            let Some(link) = self.world.multibody_joints.rigid_body_link(arm.bodies[1]).copied() else {
+            let Some(link) = self
+                .world
+                .multibody_joints
+                .rigid_body_link(arm.bodies[1])
+                .copied()
+            else {
                 continue;
             };
             let bodies = &self.world.bodies;
-            let Some(mb) = self.world.multibody_joints.get_multibody_mut(link.multibody) else {
+            let Some(mb) = self
+                .world
+                .multibody_joints
+                .get_multibody_mut(link.multibody)
+            else {
                 continue;
             };
             mb.forward_kinematics(bodies, false);
@@ -277,13 +319,16 @@ impl CupStackingCell {
             mb.damping_mut().fill(0.0);
             let mut link_ids = [0usize; 7];
             for (k, b) in arm.bodies.iter().enumerate() {
-                link_ids[k] = mb.links().find(|l| l.rigid_body_handle() == *b).map_or(0, |l| l.link_id());
+                link_ids[k] = mb
+                    .links()
+                    .find(|l| l.rigid_body_handle() == *b)
+                    .map_or(0, MultibodyLink::link_id);
             }
             let finger_mass_eff = 2.0 * omx::GRIPPER_INERTIA_KG_M2
                 / (omx::GRIPPER_GAP_PER_RAD_M * omx::GRIPPER_GAP_PER_RAD_M);
             let assembly: Vec<usize> = link_ids
                 .iter()
-                .map(|&id| mb.link(id).map_or(0, |l| l.assembly_id()))
+                .map(|&id| mb.link(id).map_or(0, MultibodyLink::assembly_id))
                 .collect();
             let arm_arm = mb.armature_mut();
             for k in 1..5 {
@@ -344,13 +389,22 @@ impl CupStackingCell {
         let Some(mb) = self.world.multibody_joints.get_multibody(link.multibody) else {
             return (0.0, 0.0);
         };
-        let Some(l) = mb.link(link.id) else { return (0.0, 0.0) };
+        let Some(l) = mb.link(link.id) else {
+            return (0.0, 0.0);
+        };
         let coords = l.joint().coords();
         let locked = l.joint().data.locked_axes;
         // The free axis: angular X for revolute, linear X for prismatic (joint frame).
-        let axis = if locked.contains(JointAxesMask::LIN_X) { 3 } else { 0 };
+        let axis = if locked.contains(JointAxesMask::LIN_X) {
+            3
+        } else {
+            0
+        };
         let vel = mb.joint_velocity(l);
-        (f64::from(coords[axis]), vel.iter().next().map_or(0.0, |v| f64::from(*v)))
+        (
+            f64::from(coords[axis]),
+            vel.iter().next().map_or(0.0, |v| f64::from(*v)),
+        )
     }
 
     /// Joint angles [rad] and velocities [rad/s] of an arm, joints 1–5 (Joint5 = gripper motor).
@@ -371,7 +425,8 @@ impl CupStackingCell {
     /// Sets the joint torques [N·m] an arm's motors apply during the next step, clamped to the
     /// actuator limit of the spec.
     pub fn set_torques(&mut self, role: Role, torque_nm: &[f64; ARM_DOF]) {
-        let limits: [f64; ARM_DOF] = std::array::from_fn(|j| self.spec.arms[0].joints[j].max_torque_nm);
+        let limits: [f64; ARM_DOF] =
+            std::array::from_fn(|j| self.spec.arms[0].joints[j].max_torque_nm);
         let arm = match role {
             Role::Leader => &mut self.leader,
             Role::Follower => &mut self.follower,
@@ -398,12 +453,15 @@ impl CupStackingCell {
             }
         }
         // Plant friction (viscous) adds to the motor torque.
-        let tau: [f64; ARM_DOF] = std::array::from_fn(|j| arm.torque_nm[j] - omx::VISCOUS_FRICTION_NM_S * vel[j]);
+        let tau: [f64; ARM_DOF] =
+            std::array::from_fn(|j| arm.torque_nm[j] - omx::VISCOUS_FRICTION_NM_S * vel[j]);
         // Revolute joints: the axis in world is the parent's rotation times the local axis.
         let axes_local = [Vector::Z, Vector::Y, Vector::Y, Vector::Y];
         for j in 0..4 {
             let (parent, child) = (arm.bodies[j], arm.bodies[j + 1]);
-            let Some(p) = self.world.bodies.get(parent) else { continue };
+            let Some(p) = self.world.bodies.get(parent) else {
+                continue;
+            };
             let axis = p.rotation() * axes_local[j];
             let t = axis * tau[j] as f32;
             if let Some(c) = self.world.bodies.get_mut(child) {
@@ -416,11 +474,15 @@ impl CupStackingCell {
         // Gripper: each finger pushed inward with τ5 / (gap per rad).
         let force = tau[4] / omx::GRIPPER_GAP_PER_RAD_M;
         let wrist = arm.bodies[4];
-        let Some(w) = self.world.bodies.get(wrist) else { return };
+        let Some(w) = self.world.bodies.get(wrist) else {
+            return;
+        };
         let inward_left = w.rotation() * Vector::new(0.0, -1.0, 0.0);
         for (k, dir) in [(5, inward_left), (6, -inward_left)] {
             let f = dir * force as f32;
-            let Some(c) = self.world.bodies.get_mut(arm.bodies[k]) else { continue };
+            let Some(c) = self.world.bodies.get_mut(arm.bodies[k]) else {
+                continue;
+            };
             let at = c.center_of_mass();
             c.add_force(f, true);
             if let Some(w) = self.world.bodies.get_mut(wrist) {
@@ -449,24 +511,42 @@ impl CupStackingCell {
 
     /// World pose of the follower's wrist (gripper body), for the gripper camera.
     pub fn follower_wrist_pose(&self) -> Pose {
-        self.world.bodies.get(self.follower.bodies[4]).map_or(Pose::IDENTITY, |b| *b.position())
+        self.world
+            .bodies
+            .get(self.follower.bodies[4])
+            .map_or(Pose::IDENTITY, |b| *b.position())
     }
 
     /// Centre of the cup to stack [m] (mean of its halves).
     pub fn cup_centre_m(&self) -> Vector3<f64> {
-        let p = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.translation()));
+        let p = |h: RigidBodyHandle| {
+            self.world
+                .bodies
+                .get(h)
+                .map_or(Vector3::zeros(), |b| to_na(b.translation()))
+        };
         0.5 * (p(self.cup[0]) + p(self.cup[1]))
     }
 
     /// Speed of the cup's centre [m/s].
     pub fn cup_speed_m_s(&self) -> f64 {
-        let v = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.linvel()));
+        let v = |h: RigidBodyHandle| {
+            self.world
+                .bodies
+                .get(h)
+                .map_or(Vector3::zeros(), |b| to_na(b.linvel()))
+        };
         (0.5 * (v(self.cup[0]) + v(self.cup[1]))).norm()
     }
 
     /// Separation of the cup halves relative to rest (negative = compressed) [m].
     pub fn cup_compression_m(&self) -> f64 {
-        let p = |h: RigidBodyHandle| self.world.bodies.get(h).map_or(Vector3::zeros(), |b| to_na(b.translation()));
+        let p = |h: RigidBodyHandle| {
+            self.world
+                .bodies
+                .get(h)
+                .map_or(Vector3::zeros(), |b| to_na(b.translation()))
+        };
         (p(self.cup[0]) - p(self.cup[1])).norm()
     }
 
@@ -479,13 +559,17 @@ impl CupStackingCell {
 
     /// Whether each follower finger touches the cup (left, right).
     pub fn fingers_on_cup(&self) -> [bool; 2] {
-        let Some(f) = self.follower.fingers else { return [false; 2] };
+        let Some(f) = self.follower.fingers else {
+            return [false; 2];
+        };
         std::array::from_fn(|k| self.cup_colliders.iter().any(|c| self.touching(f[k], *c)))
     }
 
     /// Normal force of each follower finger on the cup [N] (from the last step's impulses).
     pub fn finger_forces_n(&self) -> [f64; 2] {
-        let Some(f) = self.follower.fingers else { return [0.0; 2] };
+        let Some(f) = self.follower.fingers else {
+            return [0.0; 2];
+        };
         std::array::from_fn(|k| {
             self.cup_colliders
                 .iter()
@@ -497,7 +581,11 @@ impl CupStackingCell {
 
     /// Whether the cup touches each base cup.
     pub fn cup_on_base_cups(&self) -> [bool; 2] {
-        std::array::from_fn(|k| self.cup_colliders.iter().any(|c| self.touching(self.base_cups[k], *c)))
+        std::array::from_fn(|k| {
+            self.cup_colliders
+                .iter()
+                .any(|c| self.touching(self.base_cups[k], *c))
+        })
     }
 
     /// Whether the cup touches the table.
@@ -529,16 +617,44 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
     let wrist_mass = LINK_MASS_KG[3];
     let mprops = [
         None,
-        Some(MassProperties::new(v3(0.0, 0.0, 0.03), LINK_MASS_KG[0] as f32, v3(1e-4, 1e-4, 1e-4))),
-        Some(MassProperties::new((j3 - j2) * 0.5, LINK_MASS_KG[1] as f32, rod_inertia(LINK_MASS_KG[1], upper_len, 2))),
-        Some(MassProperties::new(v3(FOREARM_M / 2.0, 0.0, 0.0), LINK_MASS_KG[2] as f32, rod_inertia(LINK_MASS_KG[2], FOREARM_M, 0))),
-        Some(MassProperties::new(v3(0.06, 0.0, 0.0), wrist_mass as f32, rod_inertia(wrist_mass, 0.1, 0))),
-        Some(MassProperties::new(Vector::ZERO, LINK_MASS_KG[4] as f32, v3(1e-6, 1e-6, 1e-6))),
-        Some(MassProperties::new(Vector::ZERO, LINK_MASS_KG[4] as f32, v3(1e-6, 1e-6, 1e-6))),
+        Some(MassProperties::new(
+            v3(0.0, 0.0, 0.03),
+            LINK_MASS_KG[0] as f32,
+            v3(1e-4, 1e-4, 1e-4),
+        )),
+        Some(MassProperties::new(
+            (j3 - j2) * 0.5,
+            LINK_MASS_KG[1] as f32,
+            rod_inertia(LINK_MASS_KG[1], upper_len, 2),
+        )),
+        Some(MassProperties::new(
+            v3(FOREARM_M / 2.0, 0.0, 0.0),
+            LINK_MASS_KG[2] as f32,
+            rod_inertia(LINK_MASS_KG[2], FOREARM_M, 0),
+        )),
+        Some(MassProperties::new(
+            v3(0.06, 0.0, 0.0),
+            wrist_mass as f32,
+            rod_inertia(wrist_mass, 0.1, 0),
+        )),
+        Some(MassProperties::new(
+            Vector::ZERO,
+            LINK_MASS_KG[4] as f32,
+            v3(1e-6, 1e-6, 1e-6),
+        )),
+        Some(MassProperties::new(
+            Vector::ZERO,
+            LINK_MASS_KG[4] as f32,
+            v3(1e-6, 1e-6, 1e-6),
+        )),
     ];
     let mut bodies = [RigidBodyHandle::invalid(); 7];
     for k in 0..7 {
-        let builder = if k == 0 { RigidBodyBuilder::fixed() } else { RigidBodyBuilder::dynamic() };
+        let builder = if k == 0 {
+            RigidBodyBuilder::fixed()
+        } else {
+            RigidBodyBuilder::dynamic()
+        };
         let mut builder = builder.translation(origins[k]).can_sleep(false);
         if let Some(m) = mprops[k] {
             builder = builder.additional_mass_properties(m);
@@ -546,7 +662,12 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
         bodies[k] = world.bodies.insert(builder);
     }
     let spec = RobotSpec::open_manipulator_x();
-    let lim = |j: usize| [spec.arms[0].joints[j].lower_rad as f32, spec.arms[0].joints[j].upper_rad as f32];
+    let lim = |j: usize| {
+        [
+            spec.arms[0].joints[j].lower_rad as f32,
+            spec.arms[0].joints[j].upper_rad as f32,
+        ]
+    };
     let axes = [Vector::Z, Vector::Y, Vector::Y, Vector::Y];
     for j in 0..4 {
         let joint = RevoluteJointBuilder::new(axes[j])
@@ -554,28 +675,51 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
             .local_anchor2(Vector::ZERO)
             .limits(lim(j))
             .contacts_enabled(false);
-        world.multibody_joints.insert(bodies[j], bodies[j + 1], joint, true);
+        world
+            .multibody_joints
+            .insert(bodies[j], bodies[j + 1], joint, true);
     }
     let max_travel = (omx::finger_travel_m(5.1)) as f32;
-    for (k, inward) in [(5, Vector::new(0.0, -1.0, 0.0)), (6, Vector::new(0.0, 1.0, 0.0))] {
+    for (k, inward) in [
+        (5, Vector::new(0.0, -1.0, 0.0)),
+        (6, Vector::new(0.0, 1.0, 0.0)),
+    ] {
         let joint = PrismaticJointBuilder::new(inward)
             .local_anchor1(origins[k] - j4)
             .local_anchor2(Vector::ZERO)
             .limits([0.0, max_travel])
             .contacts_enabled(false);
-        world.multibody_joints.insert(bodies[4], bodies[k], joint, true);
+        world
+            .multibody_joints
+            .insert(bodies[4], bodies[k], joint, true);
     }
     let mut fingers = None;
     if follower {
         let grey = [60, 60, 70];
         let blue = [40, 90, 200];
-        let mut add = |world: &mut PhysicsWorld, body: RigidBodyHandle, builder: ColliderBuilder, rgb: Rgb| {
-            let c = world.colliders.insert_with_parent(builder.density(0.0), body, &mut world.bodies);
+        let mut add = |world: &mut PhysicsWorld,
+                       body: RigidBodyHandle,
+                       builder: ColliderBuilder,
+                       rgb: Rgb| {
+            let c =
+                world
+                    .colliders
+                    .insert_with_parent(builder.density(0.0), body, &mut world.bodies);
             drawables.push(Drawable { collider: c, rgb });
             c
         };
-        add(world, bodies[0], ColliderBuilder::cuboid(0.03, 0.03, 0.008).translation(v3(0.0, 0.0, 0.008)), grey);
-        add(world, bodies[1], ColliderBuilder::cuboid(0.02, 0.02, 0.025).translation(v3(0.0, 0.0, 0.03)), grey);
+        add(
+            world,
+            bodies[0],
+            ColliderBuilder::cuboid(0.03, 0.03, 0.008).translation(v3(0.0, 0.0, 0.008)),
+            grey,
+        );
+        add(
+            world,
+            bodies[1],
+            ColliderBuilder::cuboid(0.02, 0.02, 0.025).translation(v3(0.0, 0.0, 0.03)),
+            grey,
+        );
         let tilt = (UPPER_ARM_M[0].atan2(UPPER_ARM_M[1])) as f32;
         add(
             world,
@@ -585,14 +729,32 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
                 .rotation(Vector::new(0.0, tilt, 0.0)),
             blue,
         );
-        add(world, bodies[3], ColliderBuilder::cuboid((FOREARM_M / 2.0) as f32, 0.013, 0.013).translation(v3(FOREARM_M / 2.0, 0.0, 0.0)), blue);
-        add(world, bodies[4], ColliderBuilder::cuboid(0.04, 0.045, 0.012).translation(v3(0.045, 0.0, 0.0)), grey);
+        add(
+            world,
+            bodies[3],
+            ColliderBuilder::cuboid((FOREARM_M / 2.0) as f32, 0.013, 0.013).translation(v3(
+                FOREARM_M / 2.0,
+                0.0,
+                0.0,
+            )),
+            blue,
+        );
+        add(
+            world,
+            bodies[4],
+            ColliderBuilder::cuboid(0.04, 0.045, 0.012).translation(v3(0.045, 0.0, 0.0)),
+            grey,
+        );
         let pad = ColliderBuilder::cuboid(0.02, pad_half as f32, 0.012).friction(1.0);
         let l = add(world, bodies[5], pad.clone(), [30, 30, 30]);
         let r = add(world, bodies[6], pad, [30, 30, 30]);
         fingers = Some([l, r]);
     }
-    Arm { bodies, fingers, torque_nm: [0.0; ARM_DOF] }
+    Arm {
+        bodies,
+        fingers,
+        torque_nm: [0.0; ARM_DOF],
+    }
 }
 
 #[cfg(test)]
@@ -607,7 +769,9 @@ mod tests {
         let layout = cell.layout();
         let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
         let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
-        let high = omx::inverse_kinematics(&(cup - 0.07 * radial + Vector3::new(0.0, 0.0, 0.08)), 0.0).expect("reachable");
+        let high =
+            omx::inverse_kinematics(&(cup - 0.07 * radial + Vector3::new(0.0, 0.0, 0.08)), 0.0)
+                .expect("reachable");
         let pre = omx::inverse_kinematics(&(cup - 0.07 * radial), 0.0).expect("reachable");
         let q_goal = omx::inverse_kinematics(&cup, 0.0).expect("reachable");
         let (mut q, mut v) = ([0.0; ARM_DOF], [0.0; ARM_DOF]);
@@ -634,16 +798,59 @@ mod tests {
             cell.set_torques(Role::Follower, &tau);
             cell.step();
             if step % 500 == 0 {
-                eprintln!("t={:.2} F={:?} grip={:.3} fingers={:?} comp={:.4} cup={:?} ee={:?}", cell.time_s(), cell.finger_forces_n(), q[4], cell.fingers_on_cup(), cell.cup_compression_m(), cell.cup_centre_m().as_slice(), omx::grip_centre_m(&[q[0], q[1], q[2], q[3]]).as_slice());
+                eprintln!(
+                    "t={:.2} F={:?} grip={:.3} fingers={:?} comp={:.4} cup={:?} ee={:?}",
+                    cell.time_s(),
+                    cell.finger_forces_n(),
+                    q[4],
+                    cell.fingers_on_cup(),
+                    cell.cup_compression_m(),
+                    cell.cup_centre_m().as_slice(),
+                    omx::grip_centre_m(&[q[0], q[1], q[2], q[3]]).as_slice()
+                );
             }
         }
         cell.read(Role::Follower, &mut q, &mut v);
         for j in 0..4 {
-            assert!((q[j] - q_goal[j]).abs() < 0.05, "joint {j}: {} vs {}", q[j], q_goal[j]);
+            assert!(
+                (q[j] - q_goal[j]).abs() < 0.05,
+                "joint {j}: {} vs {}",
+                q[j],
+                q_goal[j]
+            );
         }
         assert_eq!(cell.fingers_on_cup(), [true, true]);
-        let predicted = omx::gripper_angle_rad(CUP_WIDTH_M) + 0.17 / (CUP_WALL_STIFFNESS_N_M * omx::GRIPPER_GAP_PER_RAD_M.powi(2));
+        let predicted = omx::gripper_angle_rad(CUP_WIDTH_M)
+            + 0.17 / (CUP_WALL_STIFFNESS_N_M * omx::GRIPPER_GAP_PER_RAD_M.powi(2));
         eprintln!("grip angle {} predicted {predicted}", q[4]);
         assert!((q[4] - predicted).abs() < 0.03);
+    }
+}
+
+#[cfg(test)]
+mod cup_tests {
+    use super::*;
+
+    /// Squeezing the halves with ±F compresses the wall by F/k.
+    #[test]
+    fn cup_wall_compresses_by_force_over_stiffness() {
+        let mut cell = CupStackingCell::new(5);
+        let f = 5.0_f32;
+        for _ in 0..1500 {
+            let axis = cell.world.bodies[cell.cup[0]].rotation() * Vector::Y;
+            let c0 = cell.world.bodies[cell.cup[0]].center_of_mass();
+            let c1 = cell.world.bodies[cell.cup[1]].center_of_mass();
+            cell.world.bodies[cell.cup[0]].reset_forces(true);
+            cell.world.bodies[cell.cup[1]].reset_forces(true);
+            cell.world.bodies[cell.cup[0]].add_force_at_point(-axis * f, c0, true);
+            cell.world.bodies[cell.cup[1]].add_force_at_point(axis * f, c1, true);
+            cell.step();
+        }
+        let expected = f64::from(f) / CUP_WALL_STIFFNESS_N_M;
+        let comp = cell.cup_compression_m();
+        assert!(
+            (comp - expected).abs() < 0.2 * expected,
+            "compression {comp} vs {expected}"
+        );
     }
 }

@@ -1,0 +1,54 @@
+//! The control tick allocates nothing: a counting global allocator over 10 000+ ticks.
+#![allow(unsafe_code)] // a GlobalAlloc wrapper is unsafe by definition; it only counts.
+#![allow(missing_docs)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use bilat_edge::collect::gravity;
+use bilat_edge::controller::{BilateralConfig, BilateralController};
+use bilat_sim::omx;
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: forwards to the system allocator unchanged.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn controller_tick_and_gravity_model_do_not_allocate() {
+    let mut c = BilateralController::new(
+        &BilateralConfig::default(),
+        &omx::NOMINAL_INERTIA_KG_M2,
+        omx::VISCOUS_FRICTION_NM_S,
+    )
+    .expect("default config is valid");
+    let mut ql = [0.1, 0.2, 0.3, -0.4, 2.0];
+    let qf = [0.1, 0.25, 0.3, -0.4, 2.1];
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let mut sum = 0.0;
+    for i in 0..20_000 {
+        ql[0] = (f64::from(i) * 1e-3).sin();
+        let gl = gravity(&ql);
+        let gf = gravity(&qf);
+        let out = c.tick(&ql, &qf, &gl, &gf);
+        sum += out.follower[0];
+    }
+    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    assert!(sum.is_finite());
+    assert_eq!(after - before, 0, "allocations during 20 000 ticks");
+}
