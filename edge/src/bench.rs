@@ -100,6 +100,11 @@ pub fn run(camera_width: usize, camera_height: usize) -> anyhow::Result<()> {
         o.recording.bytes as f64 / 1e6,
         o.recording.bytes as f64 / 1e3 / o.duration_s
     );
+    let f = o.fidelity;
+    println!(
+        "  bilateral fidelity (soft episode): free-motion RMS |θl−θf| {:.4} rad, max {:.4} rad; grasp: mean |τl+τf| {:.4} N·m vs follower grip {:.4} N·m",
+        f.free_motion_rms_rad, f.max_position_error_rad, f.grasp_force_error_nm, f.grasp_torque_nm
+    );
     std::fs::remove_dir_all(&dir).ok();
     Ok(())
 }

@@ -257,7 +257,7 @@ fn collect_publishes_the_live_streams_on_zenoh() {
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn");
-    let deadline = Instant::now() + Duration::from_secs(60);
+    let deadline = Instant::now() + Duration::from_mins(1);
     let mut received = 0;
     let mut names = 0;
     while Instant::now() < deadline && received < 200 {
