@@ -166,7 +166,7 @@ impl CupStackingCell {
         ip.contact_softness = SpringCoefficients::new(1000.0, 1.0);
         ip.static_contact_softness = SpringCoefficients::new(1000.0, 1.0);
         ip.contact_recycling = false;
-        ip.num_solver_iterations = 4;
+        ip.num_solver_iterations = 2;
 
         let mut drawables = Vec::new();
         // Table: top surface at z = 0.
