@@ -33,8 +33,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::EdgeError;
 
-/// Most joints one role (leader or follower) may have.
-pub const MAX_JOINTS: usize = 16;
+/// Most joints one role (leader or follower) may have (shared with the recorder's samples).
+pub use crate::recorder::MAX_JOINTS;
 
 /// Gains, cut-offs and the control period. All defaults keep both OpenManipulator-X arms
 /// stable through the whole cup-stacking task.
