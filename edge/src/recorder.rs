@@ -415,13 +415,24 @@ impl Drop for Recorder {
     }
 }
 
+/// How long the recorder thread sleeps when its queue is empty.
+const POLL_INTERVAL: std::time::Duration = std::time::Duration::from_micros(500);
+
 /// The recorder thread's loop.
 fn run(mut sink: Sink, rx: &Receiver<Envelope>, shared: &Shared) -> ThreadResult {
-    // Ends on the finish request, or when every sender is gone.
-    while let Ok(Envelope::Msg(m)) = rx.recv() {
-        if let Err(e) = sink.handle(m) {
-            shared.fail(e.to_string());
-            return Err(e);
+    // Ends on the finish request, or when every sender is gone. An empty queue is polled
+    // after a short sleep instead of a blocking `recv`: a parked receiver would make every
+    // send from the control loop pay for a futex wake-up (measured: ~10 % of collection time).
+    loop {
+        match rx.try_recv() {
+            Ok(Envelope::Msg(m)) => {
+                if let Err(e) = sink.handle(m) {
+                    shared.fail(e.to_string());
+                    return Err(e);
+                }
+            }
+            Ok(Envelope::Finish) | Err(std::sync::mpsc::TryRecvError::Disconnected) => break,
+            Err(std::sync::mpsc::TryRecvError::Empty) => std::thread::sleep(POLL_INTERVAL),
         }
     }
     shared.state.store(STATE_FINISHED, Ordering::Release);

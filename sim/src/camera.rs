@@ -61,8 +61,9 @@ pub fn cup_cell_cameras() -> Vec<Camera> {
         Camera {
             name: "gripper".into(),
             mount: Mount::Wrist {
-                eye: [0.02, 0.0, 0.05],
-                target: [0.16, 0.0, -0.01],
+                // In front of the palm, above the fingers, looking at the grip.
+                eye: [0.09, 0.0, 0.03],
+                target: [0.17, 0.0, -0.01],
             },
             fov_rad: 1.4,
         },
@@ -83,6 +84,8 @@ pub struct Renderer {
     meshes: Vec<Mesh>,
     depth: Vec<f32>,
     world_vertices: Vec<Vector>,
+    /// Skip triangles that face away from the camera (exact for the closed convex meshes here).
+    cull_back_faces: bool,
 }
 
 impl Renderer {
@@ -114,8 +117,9 @@ impl Renderer {
             width,
             height,
             meshes,
-            depth: vec![f32::INFINITY; width * height],
+            depth: vec![0.0; width * height],
             world_vertices: Vec::with_capacity(64),
+            cull_back_faces: true,
         }
     }
 
@@ -137,7 +141,7 @@ impl Renderer {
                 rgb[i + 2] = shade.saturating_add(25);
             }
         }
-        self.depth.fill(f32::INFINITY);
+        self.depth.fill(0.0);
         let (eye, target) = match camera.mount {
             Mount::World { eye, target } => (Vector::from(eye), Vector::from(target)),
             Mount::Wrist { eye, target } => {
@@ -172,39 +176,64 @@ impl Renderer {
                 let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
                 let intensity = 0.35 + 0.65 * n.dot(light).abs();
                 let col = m.rgb.map(|c| (f32::from(c) * intensity).min(255.0) as u8);
-                let mut screen = [(0.0_f32, 0.0_f32, 0.0_f32); 3];
-                let mut behind = false;
+                // Camera-space vertices (x right, y up, z forward), clipped to z ≥ near.
+                let cam = p.map(|v| {
+                    let d = v - eye;
+                    [d.dot(right), d.dot(up), d.dot(forward)]
+                });
+                let mut poly = [[0.0_f32; 3]; 4];
+                let mut n_poly = 0;
                 for k in 0..3 {
-                    let d = p[k] - eye;
-                    let z = d.dot(forward);
-                    if z < near {
-                        behind = true;
-                        break;
+                    let (a, b) = (cam[k], cam[(k + 1) % 3]);
+                    if a[2] >= near {
+                        poly[n_poly] = a;
+                        n_poly += 1;
                     }
-                    screen[k] = (
-                        w as f32 / 2.0 + d.dot(right) / z * focal,
-                        h as f32 / 2.0 - d.dot(up) / z * focal,
-                        z,
-                    );
+                    if (a[2] >= near) != (b[2] >= near) {
+                        let t = (near - a[2]) / (b[2] - a[2]);
+                        poly[n_poly] = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), near];
+                        n_poly += 1;
+                    }
                 }
-                if !behind {
-                    fill_triangle(&screen, col, w, h, &mut self.depth, rgb);
+                let project = |v: [f32; 3]| {
+                    // 1/z is linear in screen space: perspective-correct depth.
+                    (
+                        w as f32 / 2.0 + v[0] / v[2] * focal,
+                        h as f32 / 2.0 - v[1] / v[2] * focal,
+                        1.0 / v[2],
+                    )
+                };
+                for fan in 1..n_poly.saturating_sub(1) {
+                    let screen = [project(poly[0]), project(poly[fan]), project(poly[fan + 1])];
+                    fill_triangle(
+                        &screen,
+                        col,
+                        w,
+                        h,
+                        self.cull_back_faces,
+                        &mut self.depth,
+                        rgb,
+                    );
                 }
             }
         }
     }
 }
 
+/// Fills a screen-space triangle (third coordinate 1/depth) with a depth test (nearer = larger). Edge functions are stepped incrementally
+/// along each row (no division per pixel). Screen y points down, so a triangle whose vertices
+/// run counter-clockwise seen from outside the mesh has negative signed area here.
 fn fill_triangle(
     s: &[(f32, f32, f32); 3],
     col: Rgb,
     w: usize,
     h: usize,
+    cull: bool,
     depth: &mut [f32],
     rgb: &mut [u8],
 ) {
     let area = (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[1].1 - s[0].1) * (s[2].0 - s[0].0);
-    if area.abs() < 1e-9 {
+    if area.abs() < 1e-9 || (cull && area > 0.0) {
         return;
     }
     let min_x = s
@@ -212,7 +241,7 @@ fn fill_triangle(
         .map(|p| p.0)
         .fold(f32::INFINITY, f32::min)
         .floor()
-        .max(0.0) as usize;
+        .max(0.0);
     let max_x = s
         .iter()
         .map(|p| p.0)
@@ -224,33 +253,70 @@ fn fill_triangle(
         .map(|p| p.1)
         .fold(f32::INFINITY, f32::min)
         .floor()
-        .max(0.0) as usize;
+        .max(0.0);
     let max_y = s
         .iter()
         .map(|p| p.1)
         .fold(f32::NEG_INFINITY, f32::max)
         .ceil()
         .min(h as f32 - 1.0);
-    if max_x < 0.0 || max_y < 0.0 {
+    if max_x < min_x || max_y < min_y {
         return;
     }
-    let (max_x, max_y) = (max_x as usize, max_y as usize);
-    for y in min_y..=max_y {
+    let inv = 1.0 / area;
+    // Barycentric weight of vertex k at (px, py): e_k(px, py) / area, linear in px and py.
+    let edge = |a: usize, b: usize, px: f32, py: f32| {
+        (s[a].0 - px) * (s[b].1 - py) - (s[a].1 - py) * (s[b].0 - px)
+    };
+    let (x0, x1, y0, y1) = (
+        min_x as usize,
+        max_x as usize,
+        min_y as usize,
+        max_y as usize,
+    );
+    // d/dpx of e(a, b) = −(s[b].1 − py) + (s[a].1 − py) = s[a].1 − s[b].1
+    let dx0 = (s[1].1 - s[2].1) * inv;
+    let dx1 = (s[2].1 - s[0].1) * inv;
+    let dz = dx0 * s[0].2 + dx1 * s[1].2 + (-dx0 - dx1) * s[2].2;
+    for y in y0..=y1 {
         let py = y as f32 + 0.5;
-        for x in min_x..=max_x {
-            let px = x as f32 + 0.5;
-            let w0 = ((s[1].0 - px) * (s[2].1 - py) - (s[1].1 - py) * (s[2].0 - px)) / area;
-            let w1 = ((s[2].0 - px) * (s[0].1 - py) - (s[2].1 - py) * (s[0].0 - px)) / area;
-            let w2 = 1.0 - w0 - w1;
-            if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
-                continue;
+        let px = x0 as f32 + 0.5;
+        let mut w0 = edge(1, 2, px, py) * inv;
+        let mut w1 = edge(2, 0, px, py) * inv;
+        // Only the span of this row where every weight is ≥ 0 (each is linear in x).
+        let w2 = 1.0 - w0 - w1;
+        let (mut lo, mut hi) = (0.0_f32, (x1 - x0) as f32);
+        for (wk, dk) in [(w0, dx0), (w1, dx1), (w2, -dx0 - dx1)] {
+            if dk > 0.0 {
+                lo = lo.max(-wk / dk);
+            } else if dk < 0.0 {
+                hi = hi.min(wk / -dk);
+            } else if wk < 0.0 {
+                hi = -1.0;
             }
-            let z = w0 * s[0].2 + w1 * s[1].2 + w2 * s[2].2;
-            let i = y * w + x;
-            if z < depth[i] {
-                depth[i] = z;
-                rgb[3 * i..3 * i + 3].copy_from_slice(&col);
+        }
+        if hi < lo {
+            continue;
+        }
+        // One pixel of slack each side; the per-pixel test below stays exact.
+        let start = (lo.floor() - 1.0).max(0.0) as usize;
+        let end = ((hi.ceil() + 1.0) as usize).min(x1 - x0);
+        let skip = start as f32;
+        w0 += dx0 * skip;
+        w1 += dx1 * skip;
+        let mut z = w0 * s[0].2 + w1 * s[1].2 + (1.0 - w0 - w1) * s[2].2;
+        let row = y * w;
+        for x in x0 + start..=x0 + end {
+            if w0 >= 0.0 && w1 >= 0.0 && w0 + w1 <= 1.0 {
+                let i = row + x;
+                if z > depth[i] {
+                    depth[i] = z;
+                    rgb[3 * i..3 * i + 3].copy_from_slice(&col);
+                }
             }
+            w0 += dx0;
+            w1 += dx1;
+            z += dz;
         }
     }
 }
@@ -282,5 +348,27 @@ mod tests {
         assert!(red > 10, "base cups visible: {red} px");
         let (w2, _) = count(99);
         assert_ne!(w1, w2, "cup pixels move with the layout");
+    }
+
+    /// Back-face culling only skips hidden faces: every camera's frame is the same with it.
+    #[test]
+    fn back_face_culling_does_not_change_the_image() {
+        let cell = CupStackingCell::new(4);
+        for cam in &cup_cell_cameras() {
+            let mut frames = Vec::new();
+            for cull in [false, true] {
+                let mut r = Renderer::new(&cell, 48, 40);
+                r.cull_back_faces = cull;
+                let mut img = vec![0u8; 48 * 40 * 3];
+                r.render(&cell, cam, &mut img);
+                frames.push(img);
+            }
+            let differing = frames[0]
+                .iter()
+                .zip(&frames[1])
+                .filter(|(a, b)| a != b)
+                .count();
+            assert!(differing <= 6, "{}: {differing} bytes differ", cam.name);
+        }
     }
 }

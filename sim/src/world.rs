@@ -69,6 +69,10 @@ pub struct Arm {
     pub bodies: [RigidBodyHandle; 7],
     /// Finger colliders (follower only).
     pub fingers: Option<[ColliderHandle; 2]>,
+    /// Finger links: 2 on the follower (they touch the cup); the leader, which touches
+    /// nothing, has one link carrying both fingers' mass — the same Joint5 dynamics with one
+    /// DOF and no coupling constraint fewer (cheaper to simulate).
+    pub finger_links: usize,
     /// Last torques applied [N·m], joints 1–5.
     torque_nm: [f64; ARM_DOF],
 }
@@ -336,21 +340,25 @@ impl CupStackingCell {
                     arm_arm[assembly[k]] = omx::ARM_ARMATURE_KG_M2 as f32;
                 }
             }
-            for k in 5..7 {
+            let per_link = 2.0 / arm.finger_links as f64;
+            for k in 5..5 + arm.finger_links {
                 if assembly[k] < n {
-                    arm_arm[assembly[k]] = (finger_mass_eff - omx::LINK_MASS_KG[4]) as f32;
+                    arm_arm[assembly[k]] =
+                        (per_link * (finger_mass_eff - omx::LINK_MASS_KG[4])) as f32;
                 }
             }
-            mb.add_dof_coupling(MultibodyDofCoupling {
-                link1: link_ids[5],
-                dof1: 0,
-                axis1: 0,
-                link2: link_ids[6],
-                dof2: 0,
-                axis2: 0,
-                coeff: 1.0,
-                offset: 0.0,
-            });
+            if arm.finger_links == 2 {
+                mb.add_dof_coupling(MultibodyDofCoupling {
+                    link1: link_ids[5],
+                    dof1: 0,
+                    axis1: 0,
+                    link2: link_ids[6],
+                    dof2: 0,
+                    axis2: 0,
+                    coeff: 1.0,
+                    offset: 0.0,
+                });
+            }
         }
     }
 
@@ -417,7 +425,11 @@ impl CupStackingCell {
         }
         // s = travel of each finger inward; gap = open gap − (s_left + s_right).
         let (sl, vl) = self.link_coord(arm.bodies[5]);
-        let (sr, vr) = self.link_coord(arm.bodies[6]);
+        let (sr, vr) = if arm.finger_links == 2 {
+            self.link_coord(arm.bodies[6])
+        } else {
+            (sl, vl)
+        };
         angle[4] = omx::GRIPPER_OPEN_RAD + (sl + sr) / omx::GRIPPER_GAP_PER_RAD_M;
         velocity[4] = (vl + vr) / omx::GRIPPER_GAP_PER_RAD_M;
     }
@@ -471,14 +483,18 @@ impl CupStackingCell {
                 p.add_torque(-t, true);
             }
         }
-        // Gripper: each finger pushed inward with τ5 / (gap per rad).
-        let force = tau[4] / omx::GRIPPER_GAP_PER_RAD_M;
+        // Gripper: each finger pushed inward with τ5 / (gap per rad) (twice that on a single
+        // link that carries both fingers).
+        let force = tau[4] / omx::GRIPPER_GAP_PER_RAD_M * 2.0 / arm.finger_links as f64;
         let wrist = arm.bodies[4];
         let Some(w) = self.world.bodies.get(wrist) else {
             return;
         };
         let inward_left = w.rotation() * Vector::new(0.0, -1.0, 0.0);
-        for (k, dir) in [(5, inward_left), (6, -inward_left)] {
+        for (k, dir) in [(5, inward_left), (6, -inward_left)]
+            .into_iter()
+            .take(arm.finger_links)
+        {
             let f = dir * force as f32;
             let Some(c) = self.world.bodies.get_mut(arm.bodies[k]) else {
                 continue;
@@ -615,6 +631,8 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
     ];
     let upper_len = UPPER_ARM_M[0].hypot(UPPER_ARM_M[1]);
     let wrist_mass = LINK_MASS_KG[3];
+    let finger_links: usize = if follower { 2 } else { 1 };
+    let finger_mass = LINK_MASS_KG[4] * 2.0 / finger_links as f64;
     let mprops = [
         None,
         Some(MassProperties::new(
@@ -639,17 +657,17 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
         )),
         Some(MassProperties::new(
             Vector::ZERO,
-            LINK_MASS_KG[4] as f32,
+            finger_mass as f32,
             v3(1e-6, 1e-6, 1e-6),
         )),
         Some(MassProperties::new(
             Vector::ZERO,
-            LINK_MASS_KG[4] as f32,
+            finger_mass as f32,
             v3(1e-6, 1e-6, 1e-6),
         )),
     ];
     let mut bodies = [RigidBodyHandle::invalid(); 7];
-    for k in 0..7 {
+    for k in 0..5 + finger_links {
         let builder = if k == 0 {
             RigidBodyBuilder::fixed()
         } else {
@@ -683,7 +701,10 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
     for (k, inward) in [
         (5, Vector::new(0.0, -1.0, 0.0)),
         (6, Vector::new(0.0, 1.0, 0.0)),
-    ] {
+    ]
+    .into_iter()
+    .take(finger_links)
+    {
         let joint = PrismaticJointBuilder::new(inward)
             .local_anchor1(origins[k] - j4)
             .local_anchor2(Vector::ZERO)
@@ -753,6 +774,7 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
     Arm {
         bodies,
         fingers,
+        finger_links,
         torque_nm: [0.0; ARM_DOF],
     }
 }

@@ -294,15 +294,24 @@ fn kill_9_mid_episode_leaves_a_readable_recording() {
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn");
-    std::thread::sleep(Duration::from_millis(1500));
+    // Kill once the recording is well under way (a whole episode is ~3.7 MB).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let file = loop {
+        let current = std::fs::read_dir(&out)
+            .ok()
+            .and_then(|mut d| d.next())
+            .and_then(Result::ok)
+            .map(|e| e.path());
+        if let Some(f) = current
+            && std::fs::metadata(&f).map_or(0, |m| m.len()) > 400_000
+        {
+            break f;
+        }
+        assert!(Instant::now() < deadline, "no recording grew within 30 s");
+        std::thread::sleep(Duration::from_millis(5));
+    };
     child.kill().expect("kill -9"); // SIGKILL on Unix
     child.wait().expect("reap");
-    let file = std::fs::read_dir(&out)
-        .expect("out")
-        .next()
-        .expect("a file")
-        .expect("entry")
-        .path();
     let o = run(&["inspect", "--json", file.to_str().expect("utf8")]);
     assert!(o.status.success(), "{}", text(&o));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
