@@ -84,6 +84,8 @@ pub struct Renderer {
     meshes: Vec<Mesh>,
     depth: Vec<f32>,
     world_vertices: Vec<Vector>,
+    /// The background frame (rgb8).
+    background: Vec<u8>,
     /// Skip triangles that face away from the camera (exact for the closed convex meshes here).
     cull_back_faces: bool,
 }
@@ -119,6 +121,7 @@ impl Renderer {
             meshes,
             depth: vec![0.0; width * height],
             world_vertices: Vec::with_capacity(64),
+            background: background(width, height),
             cull_back_faces: true,
         }
     }
@@ -131,16 +134,8 @@ impl Renderer {
     /// Renders one frame into `rgb` (`3·width·height` bytes, row-major rgb8).
     pub fn render(&mut self, cell: &CupStackingCell, camera: &Camera, rgb: &mut [u8]) {
         let (w, h) = (self.width, self.height);
-        // Background: a dim wall gradient.
-        for y in 0..h {
-            let shade = 90 + (60 * y / h.max(1)) as u8;
-            for x in 0..w {
-                let i = 3 * (y * w + x);
-                rgb[i] = shade;
-                rgb[i + 1] = shade;
-                rgb[i + 2] = shade.saturating_add(25);
-            }
-        }
+        // Background: a dim wall gradient, computed once.
+        rgb.copy_from_slice(&self.background);
         self.depth.fill(0.0);
         let (eye, target) = match camera.mount {
             Mount::World { eye, target } => (Vector::from(eye), Vector::from(target)),
@@ -218,6 +213,18 @@ impl Renderer {
             }
         }
     }
+}
+
+fn background(w: usize, h: usize) -> Vec<u8> {
+    let mut rgb = vec![0u8; 3 * w * h];
+    for y in 0..h {
+        let shade = 90 + (60 * y / h.max(1)) as u8;
+        for x in 0..w {
+            let i = 3 * (y * w + x);
+            rgb[i..i + 3].copy_from_slice(&[shade, shade, shade.saturating_add(25)]);
+        }
+    }
+    rgb
 }
 
 /// Fills a screen-space triangle (third coordinate 1/depth) with a depth test (nearer = larger). Edge functions are stepped incrementally
