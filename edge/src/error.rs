@@ -20,15 +20,6 @@ pub enum EdgeError {
         #[source]
         source: std::io::Error,
     },
-    /// Opening or reading a file failed.
-    #[error("cannot read {}: {source} (does the file exist and is it readable?)", path.display())]
-    Read {
-        /// The file being read.
-        path: PathBuf,
-        /// What the operating system said.
-        #[source]
-        source: std::io::Error,
-    },
     /// The MCAP library rejected a write or a file is not MCAP; the text says which file and
     /// which step.
     #[error("MCAP: {0}")]

@@ -16,158 +16,18 @@
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
-use std::fs::File;
-use std::io::Read;
 use std::path::Path;
 
 use bilat_schemas::cdr;
 use bilat_schemas::keys::Stream;
 use bilat_schemas::msg::{EpisodeMeta, JointState};
 use bilat_schemas::robot::RobotSpec;
-use mcap::records::Record;
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde::Serialize;
 
 use crate::EdgeError;
 use crate::recorder::EPISODE_METADATA_NAME;
 
-/// One message as stored: borrowed from the reader, valid during the callback.
-#[derive(Debug, Clone, Copy)]
-pub struct RawMessage<'a> {
-    /// Channel topic, e.g. `/follower/joint_state`.
-    pub topic: &'a str,
-    /// Schema name, e.g. `sensor_msgs/msg/JointState` (empty if the channel has none).
-    pub schema_name: &'a str,
-    /// Log time [ns] (sim time in our recordings).
-    pub log_time_ns: u64,
-    /// The message bytes (CDR with its encapsulation header in our recordings).
-    pub data: &'a [u8],
-}
-
-/// What a linear read found besides the messages.
-#[derive(Debug, Clone, Default)]
-pub struct ReadOutcome {
-    /// File size [bytes].
-    pub file_size_bytes: u64,
-    /// Messages passed to the callback.
-    pub messages: u64,
-    /// Whether the file ends with a footer (the writer finished it).
-    pub finalised: bool,
-    /// Why reading stopped early, if it did (crash, kill -9, copy cut short).
-    pub truncated: Option<String>,
-    /// Metadata records, in file order.
-    pub metadata: Vec<(String, BTreeMap<String, String>)>,
-}
-
-/// Streams every message of an MCAP file, in file order, to `on_message`.
-///
-/// A file that ends early (no footer, a chunk cut short) is not an error: every complete record
-/// before the damage is delivered and [`ReadOutcome::truncated`] says what stopped the read. A
-/// file that is not MCAP at all, or cannot be read, is an error; so is an error returned by
-/// `on_message`, which stops the read.
-pub fn read_messages(
-    path: &Path,
-    mut on_message: impl FnMut(RawMessage<'_>) -> Result<(), EdgeError>,
-) -> Result<ReadOutcome, EdgeError> {
-    let read_error = |source| EdgeError::Read {
-        path: path.to_owned(),
-        source,
-    };
-    let mut file = File::open(path).map_err(read_error)?;
-    let file_size_bytes = file.metadata().map_err(read_error)?.len();
-    // No record can be longer than the file: a corrupt length then fails instead of allocating.
-    let limit = usize::try_from(file_size_bytes).unwrap_or(usize::MAX);
-    let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default().with_record_length_limit(limit),
-    );
-    let mut schemas: HashMap<u16, String> = HashMap::new();
-    let mut channels: HashMap<u16, (String, u16)> = HashMap::new();
-    let mut out = ReadOutcome {
-        file_size_bytes,
-        ..ReadOutcome::default()
-    };
-    let mut records = 0u64;
-    let stopped = loop {
-        let Some(event) = reader.next_event() else {
-            break None;
-        };
-        match event {
-            Ok(LinearReadEvent::ReadRequest(n)) => {
-                let got = read_some(&mut file, reader.insert(n)).map_err(read_error)?;
-                reader.notify_read(got);
-            }
-            Ok(LinearReadEvent::Record { opcode, data }) => {
-                records += 1;
-                match mcap::parse_record(opcode, data) {
-                    Ok(Record::Schema { header, .. }) => {
-                        schemas.insert(header.id, header.name);
-                    }
-                    Ok(Record::Channel(c)) => {
-                        channels.insert(c.id, (c.topic, c.schema_id));
-                    }
-                    Ok(Record::Message { header, data }) => {
-                        let Some((topic, schema_id)) = channels.get(&header.channel_id) else {
-                            break Some(format!(
-                                "message on channel {} before its channel record",
-                                header.channel_id
-                            ));
-                        };
-                        let schema_name = schemas.get(schema_id).map_or("", String::as_str);
-                        on_message(RawMessage {
-                            topic,
-                            schema_name,
-                            log_time_ns: header.log_time,
-                            data: &data,
-                        })?;
-                        out.messages += 1;
-                    }
-                    Ok(Record::Metadata(m)) => out.metadata.push((m.name, m.metadata)),
-                    Ok(Record::Footer(_)) => out.finalised = true,
-                    Ok(_) => {}
-                    Err(e) => break Some(format!("a damaged record ({e})")),
-                }
-            }
-            Err(e) => {
-                if records == 0 {
-                    return Err(EdgeError::Mcap(format!(
-                        "{} is not a readable MCAP file: {e}",
-                        path.display()
-                    )));
-                }
-                break Some(match e {
-                    mcap::McapError::UnexpectedEof => "the file ends inside a record".to_owned(),
-                    mcap::McapError::UnexpectedEoc | mcap::McapError::BadChunkLength { .. } => {
-                        "the file ends in an unfinished chunk".to_owned()
-                    }
-                    other => format!("a damaged record ({other})"),
-                });
-            }
-        }
-    };
-    out.truncated = stopped.map(|why| {
-        format!(
-            "reading stopped after {} messages: {why}; {} (a crash or kill -9 loses the \
-             last chunk, everything before it was read)",
-            out.messages,
-            if out.finalised {
-                "the file has a footer"
-            } else {
-                "the file has no footer, so its writer did not finish"
-            }
-        )
-    });
-    Ok(out)
-}
-
-/// Reads until `buf` is full or the file ends; returns the bytes read (0 only at the end).
-fn read_some(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
-    loop {
-        match file.read(buf) {
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            other => return other,
-        }
-    }
-}
+pub use bilat_schemas::episode::{RawMessage, ReadOutcome, read_messages};
 
 /// Per-topic count and stamps, and the measured rate.
 #[derive(Debug, Clone, Serialize)]
@@ -446,7 +306,7 @@ pub fn inspect(path: &Path) -> Result<InspectReport, EdgeError> {
     let mut follower_failed = false;
     let (mut first_ns, mut last_ns) = (u64::MAX, 0u64);
 
-    let outcome = read_messages(path, |m| {
+    let outcome = read_messages::<EdgeError>(path, |m| {
         let i = *channel_index.entry(m.topic.to_owned()).or_insert_with(|| {
             channels.push(ChannelStats::new(m.topic, m.schema_name));
             channels.len() - 1
@@ -907,11 +767,20 @@ mod tests {
         let junk = dir.join("junk.mcap");
         std::fs::write(&junk, b"this is not an mcap file at all").expect("write");
         let err = inspect(&junk).expect_err("not mcap");
-        assert!(matches!(err, EdgeError::Mcap(_)), "{err:?}");
+        assert!(
+            matches!(err, EdgeError::Schema(bilat_schemas::SchemaError::Mcap(_))),
+            "{err:?}"
+        );
         assert!(err.to_string().contains("junk.mcap"), "{err}");
         let missing = dir.join("missing.mcap");
         let err = inspect(&missing).expect_err("missing");
-        assert!(matches!(err, EdgeError::Read { .. }), "{err:?}");
+        assert!(
+            matches!(
+                err,
+                EdgeError::Schema(bilat_schemas::SchemaError::Read { .. })
+            ),
+            "{err:?}"
+        );
         assert!(err.to_string().contains("missing.mcap"), "{err}");
         let empty = dir.join("empty.mcap");
         std::fs::write(&empty, b"").expect("write");

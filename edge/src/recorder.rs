@@ -985,7 +985,7 @@ mod tests {
         // The follower stream decodes to what was sent, stamped with sim time.
         let mut k = 0u64;
         let mut images = 0;
-        let outcome = read_messages(&path, |m| {
+        let outcome = read_messages::<EdgeError>(&path, |m| {
             if m.topic == "/follower/joint_state" {
                 assert_eq!(m.schema_name, "sensor_msgs/msg/JointState");
                 assert_eq!(m.log_time_ns, k * 1_000_000);
@@ -1146,7 +1146,7 @@ mod tests {
         testing::send_episode(&recorder);
         let tap = recorder.tap();
         drop(recorder);
-        let outcome = read_messages(&path, |_| Ok(())).expect("read");
+        let outcome = read_messages::<EdgeError>(&path, |_| Ok(())).expect("read");
         assert!(
             outcome.finalised && outcome.truncated.is_none(),
             "{outcome:?}"
@@ -1174,7 +1174,8 @@ mod tests {
         let bound = TOTAL - DEFAULT_FLUSH_EVERY_MESSAGES as u64;
         let mut seen = 0;
         for _ in 0..500 {
-            let outcome = read_messages(&path, |_| Ok(())).expect("a crashed file is readable");
+            let outcome =
+                read_messages::<EdgeError>(&path, |_| Ok(())).expect("a crashed file is readable");
             assert!(!outcome.finalised);
             assert!(outcome.truncated.is_some());
             seen = outcome.messages;
@@ -1250,7 +1251,7 @@ mod tests {
         recorder.finish().expect("finish");
 
         let mut from_file = Vec::new();
-        read_messages(&path, |m| {
+        read_messages::<EdgeError>(&path, |m| {
             if m.topic == "/follower/joint_state" || m.topic == "/camera/overhead" {
                 from_file.push((m.topic.to_owned(), m.data.to_vec()));
             }

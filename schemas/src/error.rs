@@ -77,6 +77,20 @@ pub enum SchemaError {
         /// What Zenoh said.
         reason: String,
     },
+
+    /// A recording could not be opened or read.
+    #[error("cannot read {}: {source} (does the file exist and is it readable?)", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What the operating system said.
+        #[source]
+        source: std::io::Error,
+    },
+
+    /// A file is not MCAP, or its records are damaged beyond the first one.
+    #[error("MCAP: {0}")]
+    Mcap(String),
 }
 
 impl SchemaError {

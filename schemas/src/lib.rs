@@ -38,6 +38,8 @@
 
 pub mod cdr;
 pub mod dynamic;
+#[cfg(feature = "mcap")]
+pub mod episode;
 pub mod error;
 pub mod keys;
 pub mod msg;

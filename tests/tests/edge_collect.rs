@@ -62,7 +62,7 @@ fn text(o: &Output) -> String {
 fn grasp_samples(path: &Path) -> Vec<(f64, f64)> {
     let mut metas = Vec::new();
     let mut joints = Vec::new();
-    read_messages(path, |m| {
+    read_messages::<bilat_edge::EdgeError>(path, |m| {
         match m.topic {
             "/episode/meta" => metas.push(decode::<EpisodeMeta>(m.data)?),
             "/follower/joint_state" => joints.push(decode::<JointState>(m.data)?),

@@ -1,0 +1,164 @@
+//! Reading episode recordings: every message of an MCAP file, in file order, tolerant of a
+//! truncated tail (a crashed or killed writer loses at most its last chunk).
+//!
+//! ```no_run
+//! use bilat_schemas::{cdr::decode, episode::read_messages, msg::JointState, SchemaError};
+//! let mut n = 0;
+//! read_messages::<SchemaError>(std::path::Path::new("episode.mcap"), |m| {
+//!     if m.topic == "/follower/joint_state" {
+//!         let _js: JointState = decode(m.data)?;
+//!         n += 1;
+//!     }
+//!     Ok(())
+//! })?;
+//! # Ok::<(), SchemaError>(())
+//! ```
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::Read;
+use std::path::Path;
+
+use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
+use crate::SchemaError;
+
+/// One message as stored: borrowed from the reader, valid during the callback.
+#[derive(Debug, Clone, Copy)]
+pub struct RawMessage<'a> {
+    /// Channel topic, e.g. `/follower/joint_state`.
+    pub topic: &'a str,
+    /// Schema name, e.g. `sensor_msgs/msg/JointState` (empty if the channel has none).
+    pub schema_name: &'a str,
+    /// Log time [ns] (sim time in our recordings).
+    pub log_time_ns: u64,
+    /// The message bytes (CDR with its encapsulation header in our recordings).
+    pub data: &'a [u8],
+}
+
+/// What a linear read found besides the messages.
+#[derive(Debug, Clone, Default)]
+pub struct ReadOutcome {
+    /// File size [bytes].
+    pub file_size_bytes: u64,
+    /// Messages passed to the callback.
+    pub messages: u64,
+    /// Whether the file ends with a footer (the writer finished it).
+    pub finalised: bool,
+    /// Why reading stopped early, if it did (crash, kill -9, copy cut short).
+    pub truncated: Option<String>,
+    /// Metadata records, in file order.
+    pub metadata: Vec<(String, BTreeMap<String, String>)>,
+}
+
+/// Streams every message of an MCAP file, in file order, to `on_message`.
+///
+/// A file that ends early (no footer, a chunk cut short) is not an error: every complete record
+/// before the damage is delivered and [`ReadOutcome::truncated`] says what stopped the read. A
+/// file that is not MCAP at all, or cannot be read, is an error; so is an error returned by
+/// `on_message`, which stops the read.
+pub fn read_messages<E: From<SchemaError>>(
+    path: &Path,
+    mut on_message: impl FnMut(RawMessage<'_>) -> Result<(), E>,
+) -> Result<ReadOutcome, E> {
+    let read_error = |source| SchemaError::Read {
+        path: path.to_owned(),
+        source,
+    };
+    let mut file = File::open(path).map_err(read_error)?;
+    let file_size_bytes = file.metadata().map_err(read_error)?.len();
+    // No record can be longer than the file: a corrupt length then fails instead of allocating.
+    let limit = usize::try_from(file_size_bytes).unwrap_or(usize::MAX);
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default().with_record_length_limit(limit),
+    );
+    let mut schemas: HashMap<u16, String> = HashMap::new();
+    let mut channels: HashMap<u16, (String, u16)> = HashMap::new();
+    let mut out = ReadOutcome {
+        file_size_bytes,
+        ..ReadOutcome::default()
+    };
+    let mut records = 0u64;
+    let stopped = loop {
+        let Some(event) = reader.next_event() else {
+            break None;
+        };
+        match event {
+            Ok(LinearReadEvent::ReadRequest(n)) => {
+                let got = read_some(&mut file, reader.insert(n)).map_err(read_error)?;
+                reader.notify_read(got);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                records += 1;
+                match mcap::parse_record(opcode, data) {
+                    Ok(Record::Schema { header, .. }) => {
+                        schemas.insert(header.id, header.name);
+                    }
+                    Ok(Record::Channel(c)) => {
+                        channels.insert(c.id, (c.topic, c.schema_id));
+                    }
+                    Ok(Record::Message { header, data }) => {
+                        let Some((topic, schema_id)) = channels.get(&header.channel_id) else {
+                            break Some(format!(
+                                "message on channel {} before its channel record",
+                                header.channel_id
+                            ));
+                        };
+                        let schema_name = schemas.get(schema_id).map_or("", String::as_str);
+                        on_message(RawMessage {
+                            topic,
+                            schema_name,
+                            log_time_ns: header.log_time,
+                            data: &data,
+                        })?;
+                        out.messages += 1;
+                    }
+                    Ok(Record::Metadata(m)) => out.metadata.push((m.name, m.metadata)),
+                    Ok(Record::Footer(_)) => out.finalised = true,
+                    Ok(_) => {}
+                    Err(e) => break Some(format!("a damaged record ({e})")),
+                }
+            }
+            Err(e) => {
+                if records == 0 {
+                    return Err(SchemaError::Mcap(format!(
+                        "{} is not a readable MCAP file: {e}",
+                        path.display()
+                    ))
+                    .into());
+                }
+                break Some(match e {
+                    mcap::McapError::UnexpectedEof => "the file ends inside a record".to_owned(),
+                    mcap::McapError::UnexpectedEoc | mcap::McapError::BadChunkLength { .. } => {
+                        "the file ends in an unfinished chunk".to_owned()
+                    }
+                    other => format!("a damaged record ({other})"),
+                });
+            }
+        }
+    };
+    out.truncated = stopped.map(|why| {
+        format!(
+            "reading stopped after {} messages: {why}; {} (a crash or kill -9 loses the \
+             last chunk, everything before it was read)",
+            out.messages,
+            if out.finalised {
+                "the file has a footer"
+            } else {
+                "the file has no footer, so its writer did not finish"
+            }
+        )
+    });
+    Ok(out)
+}
+
+/// Reads until `buf` is full or the file ends; returns the bytes read (0 only at the end).
+fn read_some(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
+    loop {
+        match file.read(buf) {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            other => return other,
+        }
+    }
+}
