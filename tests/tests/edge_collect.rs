@@ -16,31 +16,11 @@ use bilat_edge::inspect::read_messages;
 use bilat_schemas::cdr::decode;
 use bilat_schemas::msg::{EpisodeMeta, JointState};
 
-/// The release binary, built if missing (integration tests of another package do not build it).
-fn bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("test exe");
-    let dir = exe.parent().and_then(Path::parent).expect("target/release");
-    let status = Command::new(env!("CARGO"))
-        .args([
-            "build",
-            "--release",
-            "-q",
-            "-p",
-            "bilat-edge",
-            "--bin",
-            name,
-        ])
-        .status()
-        .expect("cargo build");
-    assert!(status.success(), "building {name}");
-    dir.join(name)
-}
+mod common;
+use common::{text, tmp};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("bilat-bb-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&d).ok();
-    std::fs::create_dir_all(&d).expect("tmp dir");
-    d
+fn bin(name: &str) -> PathBuf {
+    common::bin("bilat-edge", name)
 }
 
 fn run(args: &[&str]) -> Output {
@@ -48,14 +28,6 @@ fn run(args: &[&str]) -> Output {
         .args(args)
         .output()
         .expect("run bilat-edge")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
 }
 
 /// Grasp-phase follower Joint5 (angle, torque) samples of one episode.

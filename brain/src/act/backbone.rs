@@ -1,0 +1,268 @@
+//! Image backbones: torchvision ResNet-18 up to `layer4` with frozen batch norm, and a narrow
+//! ResNet-style CNN with group norm for CPU training from scratch.
+// candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
+#![allow(clippy::needless_pass_by_value)]
+
+use candle_core::{DType, Module, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+
+use super::config::Backbone;
+use super::layers::GroupNorm;
+
+/// Batch-norm epsilon (torchvision's default).
+const BN_EPS: f64 = 1e-5;
+
+/// ImageNet channel means and standard deviations, applied to `[0, 1]` images.
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+fn conv(
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    padding: usize,
+    vb: VarBuilder,
+) -> candle_core::Result<Conv2d> {
+    let cfg = Conv2dConfig {
+        padding,
+        stride,
+        ..Conv2dConfig::default()
+    };
+    candle_nn::conv2d_no_bias(cin, cout, k, cfg, vb)
+}
+
+/// Batch norm in eval semantics: `running_mean` and `running_var` are constants (detached,
+/// so they never receive a gradient and an optimiser leaves them alone); `weight` and `bias`
+/// train.
+#[derive(Debug, Clone)]
+struct FrozenBatchNorm {
+    weight: Tensor,
+    bias: Tensor,
+    running_mean: Tensor,
+    running_var: Tensor,
+}
+
+impl FrozenBatchNorm {
+    fn new(c: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(c, "weight", candle_nn::init::ONE)?,
+            bias: vb.get_with_hints(c, "bias", candle_nn::init::ZERO)?,
+            running_mean: vb
+                .get_with_hints(c, "running_mean", candle_nn::init::ZERO)?
+                .detach(),
+            running_var: vb
+                .get_with_hints(c, "running_var", candle_nn::init::ONE)?
+                .detach(),
+        })
+    }
+
+    /// `(N, C, H, W) -> (N, C, H, W)`.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let c = self.weight.dim(0)?;
+        let inv_std = (self.running_var.clone() + BN_EPS)?.sqrt()?.recip()?;
+        let scale = self.weight.mul(&inv_std)?;
+        let shift = self.bias.sub(&self.running_mean.mul(&scale)?)?;
+        x.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?
+            .broadcast_add(&shift.reshape((1, c, 1, 1))?)
+    }
+}
+
+/// Normalisation inside a block: frozen BN for ResNet-18, group norm for the narrow CNN.
+#[derive(Debug, Clone)]
+enum Norm {
+    Frozen(FrozenBatchNorm),
+    Group(GroupNorm),
+}
+
+impl Norm {
+    fn new(c: usize, frozen_bn: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(if frozen_bn {
+            Self::Frozen(FrozenBatchNorm::new(c, vb)?)
+        } else {
+            Self::Group(GroupNorm::new(c, vb)?)
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::Frozen(n) => n.forward(x),
+            Self::Group(n) => n.forward(x),
+        }
+    }
+}
+
+/// torchvision's `BasicBlock`: two 3×3 convolutions, with a 1×1 projection shortcut
+/// (`downsample.0` conv, `downsample.1` norm) when the shape changes.
+#[derive(Debug, Clone)]
+struct BasicBlock {
+    conv1: Conv2d,
+    bn1: Norm,
+    conv2: Conv2d,
+    bn2: Norm,
+    downsample: Option<(Conv2d, Norm)>,
+}
+
+impl BasicBlock {
+    fn new(
+        cin: usize,
+        cout: usize,
+        stride: usize,
+        frozen_bn: bool,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        let downsample = if stride != 1 || cin != cout {
+            Some((
+                conv(cin, cout, 1, stride, 0, vb.pp("downsample.0"))?,
+                Norm::new(cout, frozen_bn, vb.pp("downsample.1"))?,
+            ))
+        } else {
+            None
+        };
+        Ok(Self {
+            conv1: conv(cin, cout, 3, stride, 1, vb.pp("conv1"))?,
+            bn1: Norm::new(cout, frozen_bn, vb.pp("bn1"))?,
+            conv2: conv(cout, cout, 3, 1, 1, vb.pp("conv2"))?,
+            bn2: Norm::new(cout, frozen_bn, vb.pp("bn2"))?,
+            downsample,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let y = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
+        let y = self.bn2.forward(&self.conv2.forward(&y)?)?;
+        let shortcut = match &self.downsample {
+            Some((c, n)) => n.forward(&c.forward(x)?)?,
+            None => x.clone(),
+        };
+        (y + shortcut)?.relu()
+    }
+}
+
+/// Every `stride`-th element of dimension `dim` starting at `start`, `n` of them (the
+/// dimension must hold at least `start + n·stride` elements). Built from narrow + reshape so
+/// it backpropagates.
+fn strided(
+    x: &Tensor,
+    dim: usize,
+    start: usize,
+    n: usize,
+    stride: usize,
+) -> candle_core::Result<Tensor> {
+    let x = x.narrow(dim, start, n * stride)?;
+    let mut shape = x.dims().to_vec();
+    shape[dim] = n;
+    shape.insert(dim + 1, stride);
+    x.reshape(shape)?.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)
+}
+
+/// torchvision's `MaxPool2d(kernel 3, stride 2, padding 1)` on non-negative input (after a
+/// ReLU, so zero padding equals −∞ padding), built from strided slices and `maximum` because
+/// candle's max-pool has no backward pass when kernel ≠ stride. `(N, C, H, W)` →
+/// `(N, C, ceil(H/2), ceil(W/2))`.
+pub(super) fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+    let x = x
+        .pad_with_zeros(2, 1, 2 * ho + 1 - h)?
+        .pad_with_zeros(3, 1, 2 * wo + 1 - w)?;
+    let mut out: Option<Tensor> = None;
+    for dy in 0..3 {
+        let rows = strided(&x, 2, dy, ho, 2)?;
+        for dx in 0..3 {
+            let t = strided(&rows, 3, dx, wo, 2)?;
+            out = Some(match out {
+                Some(o) => o.maximum(&t)?,
+                None => t,
+            });
+        }
+    }
+    out.ok_or_else(|| candle_core::Error::Msg("empty max-pool window".into()))
+}
+
+/// The image backbone: `(N, 3, H, W)` in `[0, 1]` → feature map `(N, F, h, w)`.
+#[derive(Debug, Clone)]
+pub struct ImageBackbone {
+    stem: Conv2d,
+    stem_norm: Norm,
+    max_pool: bool,
+    blocks: Vec<BasicBlock>,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl ImageBackbone {
+    /// Builds the backbone; names follow torchvision for ResNet-18 (`conv1`, `bn1`,
+    /// `layer{1..4}.{0,1}.*`); for the narrow CNN `conv1`, `bn1`, `stages.{i}.*`.
+    pub fn new(kind: &Backbone, vb: VarBuilder) -> candle_core::Result<Self> {
+        let dev = vb.device().clone();
+        let mean = Tensor::from_slice(&IMAGENET_MEAN, (1, 3, 1, 1), &dev)?;
+        let std = Tensor::from_slice(&IMAGENET_STD, (1, 3, 1, 1), &dev)?;
+        match kind {
+            Backbone::ResNet18 => {
+                let mut blocks = Vec::new();
+                let mut cin = 64;
+                for (i, cout) in [64, 128, 256, 512].into_iter().enumerate() {
+                    let stride = if i == 0 { 1 } else { 2 };
+                    let lvb = vb.pp(format!("layer{}", i + 1));
+                    blocks.push(BasicBlock::new(cin, cout, stride, true, lvb.pp("0"))?);
+                    blocks.push(BasicBlock::new(cout, cout, 1, true, lvb.pp("1"))?);
+                    cin = cout;
+                }
+                Ok(Self {
+                    stem: conv(3, 64, 7, 2, 3, vb.pp("conv1"))?,
+                    stem_norm: Norm::new(64, true, vb.pp("bn1"))?,
+                    max_pool: true,
+                    blocks,
+                    mean,
+                    std,
+                })
+            }
+            Backbone::Narrow { channels } => {
+                let c0 = channels.first().copied().unwrap_or(1);
+                let mut cin = c0;
+                let mut blocks = Vec::new();
+                for (i, &cout) in channels.iter().enumerate() {
+                    blocks.push(BasicBlock::new(
+                        cin,
+                        cout,
+                        2,
+                        false,
+                        vb.pp(format!("stages.{i}")),
+                    )?);
+                    cin = cout;
+                }
+                Ok(Self {
+                    stem: conv(3, c0, 3, 2, 1, vb.pp("conv1"))?,
+                    stem_norm: Norm::new(c0, false, vb.pp("bn1"))?,
+                    max_pool: false,
+                    blocks,
+                    mean,
+                    std,
+                })
+            }
+        }
+    }
+
+    /// `(N, 3, H, W)` f32 in `[0, 1]` → `(N, F, h, w)`; ImageNet normalisation is applied first.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = x.to_dtype(DType::F32)?;
+        let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let mut x = self.stem_norm.forward(&self.stem.forward(&x)?)?.relu()?;
+        if self.max_pool {
+            x = max_pool_3x3_s2(&x)?;
+        }
+        for b in &self.blocks {
+            x = b.forward(&x)?;
+        }
+        Ok(x)
+    }
+}
+
+/// True for tensors that are constants, not trained: batch-norm running statistics (and
+/// torchvision's `num_batches_tracked`).
+pub fn is_frozen(name: &str) -> bool {
+    name.ends_with("running_mean")
+        || name.ends_with("running_var")
+        || name.ends_with("num_batches_tracked")
+}

@@ -1,0 +1,232 @@
+//! Building blocks that backpropagate: layer norm, group norm, attention, feed-forward and the
+//! fixed sine position embeddings.
+//!
+//! Only differentiable primitives are used in anything trained: `candle_nn::ops::softmax` (not
+//! `softmax_last_dim`) and `ops::layer_norm_slow` (not `LayerNorm::forward`), see
+//! `shared/NOTES.md`.
+// candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
+#![allow(clippy::needless_pass_by_value)]
+
+use candle_core::{D, DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, ops};
+
+/// Layer-norm epsilon (PyTorch's default).
+const LN_EPS: f32 = 1e-5;
+
+/// Layer norm over the last dimension, built from primitives so it backpropagates.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    /// `weight` (ones) and `bias` (zeros) of size `dim`, PyTorch names.
+    pub fn new(dim: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", candle_nn::init::ONE)?,
+            bias: vb.get_with_hints(dim, "bias", candle_nn::init::ZERO)?,
+        })
+    }
+
+    /// `(.., D) -> (.., D)`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        ops::layer_norm_slow(x, &self.weight, &self.bias, LN_EPS)
+    }
+}
+
+/// Group norm over `(N, C, H, W)`, built from primitives so it backpropagates.
+#[derive(Debug, Clone)]
+pub struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+}
+
+impl GroupNorm {
+    /// The largest group count ≤ 8 that divides `channels`.
+    pub fn new(channels: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let groups = (1..=8.min(channels))
+            .rev()
+            .find(|&g| channels.is_multiple_of(g))
+            .unwrap_or(1);
+        Ok(Self {
+            weight: vb.get_with_hints(channels, "weight", candle_nn::init::ONE)?,
+            bias: vb.get_with_hints(channels, "bias", candle_nn::init::ZERO)?,
+            groups,
+        })
+    }
+
+    /// `(N, C, H, W) -> (N, C, H, W)`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, c, h, w) = x.dims4()?;
+        let g = x.reshape((n, self.groups, (c / self.groups) * h * w))?;
+        let mean = g.mean_keepdim(D::Minus1)?;
+        let g = g.broadcast_sub(&mean)?;
+        let var = g.sqr()?.mean_keepdim(D::Minus1)?;
+        let g = g.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
+        g.reshape((n, c, h, w))?
+            .broadcast_mul(&self.weight.reshape((1, c, 1, 1))?)?
+            .broadcast_add(&self.bias.reshape((1, c, 1, 1))?)
+    }
+}
+
+/// Dropout that is active only when `train` is true and `p > 0`.
+pub fn dropout(x: &Tensor, p: f32, train: bool) -> candle_core::Result<Tensor> {
+    if train && p > 0.0 {
+        ops::dropout(x, p)
+    } else {
+        Ok(x.clone())
+    }
+}
+
+/// Multi-head attention with separate q/k/v/out projections.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    heads: usize,
+    dropout: f32,
+}
+
+impl Attention {
+    /// `hidden` wide, `heads` heads (`hidden % heads == 0`, checked by the config).
+    pub fn new(
+        hidden: usize,
+        heads: usize,
+        dropout: f32,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            q: candle_nn::linear(hidden, hidden, vb.pp("q_proj"))?,
+            k: candle_nn::linear(hidden, hidden, vb.pp("k_proj"))?,
+            v: candle_nn::linear(hidden, hidden, vb.pp("v_proj"))?,
+            out: candle_nn::linear(hidden, hidden, vb.pp("out_proj"))?,
+            heads,
+            dropout,
+        })
+    }
+
+    /// q `(B, Sq, D)`, k and v `(B, Sk, D)`, optional additive key mask broadcastable to
+    /// `(B, heads, Sq, Sk)` (0 = attend, a large negative number = ignore) → `(B, Sq, D)`.
+    pub fn forward(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> candle_core::Result<Tensor> {
+        let (b, sq, d) = q.dims3()?;
+        let sk = k.dim(1)?;
+        let dh = d / self.heads;
+        let split = |x: Tensor, s: usize| {
+            x.reshape((b, s, self.heads, dh))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        // (B, H, S, Dh)
+        let q = split(self.q.forward(q)?, sq)?;
+        let k = split(self.k.forward(k)?, sk)?;
+        let v = split(self.v.forward(v)?, sk)?;
+        // (B, H, Sq, Sk)
+        let mut scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
+        if let Some(m) = mask {
+            scores = scores.broadcast_add(m)?;
+        }
+        let attn = ops::softmax(&scores, D::Minus1)?;
+        let attn = dropout(&attn, self.dropout, train)?;
+        // (B, H, Sq, Dh) -> (B, Sq, D)
+        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, sq, d))?;
+        self.out.forward(&y)
+    }
+}
+
+/// Two-layer ReLU feed-forward block (ACT's default activation).
+#[derive(Debug, Clone)]
+pub struct FeedForward {
+    fc1: Linear,
+    fc2: Linear,
+    dropout: f32,
+}
+
+impl FeedForward {
+    /// `hidden -> feedforward -> hidden`.
+    pub fn new(
+        hidden: usize,
+        feedforward: usize,
+        dropout: f32,
+        vb: VarBuilder,
+    ) -> candle_core::Result<Self> {
+        Ok(Self {
+            fc1: candle_nn::linear(hidden, feedforward, vb.pp("linear1"))?,
+            fc2: candle_nn::linear(feedforward, hidden, vb.pp("linear2"))?,
+            dropout,
+        })
+    }
+
+    /// `(B, S, D) -> (B, S, D)`.
+    pub fn forward(&self, x: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+        let h = self.fc1.forward(x)?.relu()?;
+        let h = dropout(&h, self.dropout, train)?;
+        self.fc2.forward(&h)
+    }
+}
+
+/// Fixed 1-D sinusoidal table `(n, dim)`: even channels `sin(p / 10000^(2⌊i/2⌋/dim))`, odd
+/// channels the cosine (as ACT's CVAE encoder).
+pub fn sine_1d(n: usize, dim: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    let mut data = Vec::with_capacity(n * dim);
+    for p in 0..n {
+        for i in 0..dim {
+            let angle = p as f64 / 10000f64.powf((2 * (i / 2)) as f64 / dim as f64);
+            data.push(if i.is_multiple_of(2) {
+                angle.sin()
+            } else {
+                angle.cos()
+            } as f32);
+        }
+    }
+    Tensor::from_vec(data, (n, dim), dev)
+}
+
+/// Fixed 2-D sine position embedding `(h·w, hidden)` for a feature map, in row-major token
+/// order, as DETR/ACT: the first `hidden/2` channels encode the row, the rest the column;
+/// coordinates are normalised to `(0, 2π]`, frequencies `10000^(2⌊i/2⌋/(hidden/2))`,
+/// interleaved sine (even) and cosine (odd).
+pub fn sine_2d(h: usize, w: usize, hidden: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    let half = hidden / 2;
+    let two_pi = std::f64::consts::TAU;
+    let eps = 1e-6;
+    let enc = |pos: f64, i: usize| {
+        let a = pos / 10000f64.powf((2 * (i / 2)) as f64 / half as f64);
+        if i.is_multiple_of(2) {
+            a.sin()
+        } else {
+            a.cos()
+        }
+    };
+    let mut data = Vec::with_capacity(h * w * hidden);
+    for y in 0..h {
+        let py = (y + 1) as f64 / (h as f64 + eps) * two_pi;
+        for x in 0..w {
+            let px = (x + 1) as f64 / (w as f64 + eps) * two_pi;
+            for i in 0..half {
+                data.push(enc(py, i) as f32);
+            }
+            for i in 0..(hidden - half) {
+                data.push(enc(px, i) as f32);
+            }
+        }
+    }
+    Tensor::from_vec(data, (h * w, hidden), dev)
+}
+
+/// Additive key mask `(B, 1, 1, S)` from a padding indicator `(B, S)` (1 = padded):
+/// 0 where attended, -1e9 where padded (its softmax weight is exactly 0 in f32).
+pub fn key_padding_mask(pad: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, s) = pad.dims2()?;
+    (pad.to_dtype(DType::F32)? * -1e9)?.reshape((b, 1, 1, s))
+}

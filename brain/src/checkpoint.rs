@@ -1,0 +1,201 @@
+//! Checkpoints: a folder with `model.safetensors` (the weights) and `checkpoint.json` (ACT
+//! config, normalisation, text-encoder identity, robot spec, instructions seen in training,
+//! training progress). Loading checks every part against the others and refuses a mismatch
+//! with a message that says which.
+//!
+//! Both files are written to temporary names and renamed, so an interrupted save (Ctrl-C, a
+//! crash) leaves the previous checkpoint intact.
+
+use std::path::{Path, PathBuf};
+
+use bilat_schemas::robot::RobotSpec;
+use candle_core::Device;
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::BrainError;
+use crate::act::{Act, ActConfig};
+use crate::dataset::{DatasetConfig, Normalization};
+use crate::text::EncoderIdentity;
+
+/// Version of the checkpoint layout.
+pub const FORMAT_VERSION: u32 = 1;
+/// Weights file name.
+pub const WEIGHTS: &str = "model.safetensors";
+/// Metadata file name.
+pub const META: &str = "checkpoint.json";
+
+/// Everything but the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// [`FORMAT_VERSION`] at save time.
+    pub format_version: u32,
+    /// The model configuration (with data-derived sizes filled in).
+    pub act: ActConfig,
+    /// Normalisation of state and action.
+    pub norm: Normalization,
+    /// Text encoder the policy was trained with.
+    pub encoder: EncoderIdentity,
+    /// Robot the policy drives.
+    pub spec: RobotSpec,
+    /// Camera names, in input order.
+    pub cameras: Vec<String>,
+    /// Instructions seen in training.
+    pub instructions: Vec<String>,
+    /// How samples were cut.
+    pub dataset: DatasetConfig,
+    /// Optimiser steps taken.
+    pub step: u64,
+    /// Validation L1 at the last evaluation (normalised units), if any.
+    pub val_l1: Option<f32>,
+}
+
+impl CheckpointMeta {
+    /// Internal consistency: sizes of config, normalisation, spec and encoder agree.
+    pub fn validate(&self) -> Result<(), BrainError> {
+        let bad = |m: String| Err(BrainError::Checkpoint(m));
+        if self.format_version != FORMAT_VERSION {
+            return bad(format!(
+                "format version {} (this build reads {FORMAT_VERSION})",
+                self.format_version
+            ));
+        }
+        self.act.validate()?;
+        let d = self.spec.state_dim();
+        if self.act.state_dim != d || self.act.action_dim != d {
+            return bad(format!(
+                "the model expects state/action of {}/{} values but the robot spec ({}) has {d}",
+                self.act.state_dim, self.act.action_dim, self.spec.model
+            ));
+        }
+        for (name, v) in [
+            ("state_mean", &self.norm.state_mean),
+            ("state_std", &self.norm.state_std),
+            ("action_mean", &self.norm.action_mean),
+            ("action_std", &self.norm.action_std),
+        ] {
+            if v.len() != d {
+                return bad(format!(
+                    "normalisation {name} has {} values, the robot has {d}",
+                    v.len()
+                ));
+            }
+        }
+        if self.encoder.dim != self.act.language_dim {
+            return bad(format!(
+                "encoder {} gives {}-dim embeddings but the model's language token takes {}",
+                self.encoder.name, self.encoder.dim, self.act.language_dim
+            ));
+        }
+        if self.cameras.len() != self.act.cameras {
+            return bad(format!(
+                "{} camera names for a model with {} cameras",
+                self.cameras.len(),
+                self.act.cameras
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses an encoder other than the one the policy was trained with.
+    pub fn check_encoder(&self, other: &EncoderIdentity) -> Result<(), BrainError> {
+        if self.encoder.name != other.name
+            || self.encoder.weights_sha256 != other.weights_sha256
+            || self.encoder.prompt_template != other.prompt_template
+        {
+            return Err(BrainError::Checkpoint(format!(
+                "the policy was trained with encoder {} ({}, weights {}, template {:?}); got {} ({}, weights {}, template {:?})",
+                self.encoder.name,
+                self.encoder.source,
+                short(&self.encoder.weights_sha256),
+                self.encoder.prompt_template,
+                other.name,
+                other.source,
+                short(&other.weights_sha256),
+                other.prompt_template
+            )));
+        }
+        Ok(())
+    }
+}
+
+fn short(h: &str) -> &str {
+    &h[..h.len().min(12)]
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> BrainError + '_ {
+    move |source| BrainError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// Saves weights and metadata into `dir` (created if needed), atomically per file.
+pub fn save(dir: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> Result<(), BrainError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let weights = dir.join(WEIGHTS);
+    let tmp_w = dir.join(format!("{WEIGHTS}.tmp"));
+    varmap.save(&tmp_w)?;
+    let json =
+        serde_json::to_string_pretty(meta).map_err(|e| BrainError::Checkpoint(e.to_string()))?;
+    let meta_path = dir.join(META);
+    let tmp_m = dir.join(format!("{META}.tmp"));
+    std::fs::write(&tmp_m, json).map_err(io(&tmp_m))?;
+    std::fs::rename(&tmp_w, &weights).map_err(io(&weights))?;
+    std::fs::rename(&tmp_m, &meta_path).map_err(io(&meta_path))?;
+    Ok(())
+}
+
+/// Reads and validates the metadata of a checkpoint folder.
+pub fn read_meta(dir: &Path) -> Result<CheckpointMeta, BrainError> {
+    let path = dir.join(META);
+    let text = std::fs::read_to_string(&path).map_err(|e| {
+        BrainError::Checkpoint(format!(
+            "{}: {e} (is {} a checkpoint folder written by `bilat-brain train`?)",
+            path.display(),
+            dir.display()
+        ))
+    })?;
+    let meta: CheckpointMeta = serde_json::from_str(&text).map_err(|e| {
+        BrainError::Checkpoint(format!(
+            "{}: not a valid checkpoint description: {e}",
+            path.display()
+        ))
+    })?;
+    meta.validate()?;
+    Ok(meta)
+}
+
+/// A loaded policy.
+pub struct Policy {
+    /// Its metadata.
+    pub meta: CheckpointMeta,
+    /// The model.
+    pub model: Act,
+    /// Its variables (for further training).
+    pub varmap: VarMap,
+    /// Where it came from.
+    pub dir: PathBuf,
+}
+
+/// Loads a checkpoint: metadata, then a model of that config, then the weights into it. Missing
+/// or mis-shaped tensors are refused with the tensor's name.
+pub fn load(dir: &Path, device: &Device) -> Result<Policy, BrainError> {
+    let meta = read_meta(dir)?;
+    let mut varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
+    let model = Act::new(&meta.act, vb)?;
+    let weights = dir.join(WEIGHTS);
+    varmap.load(&weights).map_err(|e| {
+        BrainError::Checkpoint(format!(
+            "{}: the weights do not match the model described in {META}: {e}",
+            weights.display()
+        ))
+    })?;
+    Ok(Policy {
+        meta,
+        model,
+        varmap,
+        dir: dir.to_owned(),
+    })
+}

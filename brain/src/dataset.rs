@@ -1,0 +1,886 @@
+//! Datasets from the edge's MCAP recordings, with DABI.
+//!
+//! * **Episode**: one MCAP file — follower and leader `JointState` at the joint rate (1 kHz),
+//!   the cameras at the camera rate (100 Hz), the instruction and the final `EpisodeMeta` (robot
+//!   spec, rates). Shapes come from the recorded robot spec, so any robot loads unchanged.
+//! * **DABI** (downsampling-based augmentation for bilateral imitation): with r = joint rate /
+//!   camera rate (10), the joint stream is split into r phase-offset sequences at the camera
+//!   rate — sequence p takes joint ticks `p, p + r, p + 2r, …` and pairs tick `k·r + p` with
+//!   camera frame k (the latest frame at or before it) — so N demonstrations give r·N training
+//!   sequences aligned with the images.
+//! * **Sample** at step t of a sequence: observation = follower state at t + the frame images +
+//!   the instruction; action = the leader states at t, t+1, …, t+chunk−1 (the ACT convention:
+//!   the chunk starts at the observation), padded past the end of the episode and marked in
+//!   `action_pad`.
+//! * **State layout** (follower and leader alike): `[θ of every joint, θ̇ of every joint, τ of
+//!   every joint]` in spec joint order, units rad, rad/s, N·m.
+//! * **Normalisation**: per-dimension mean and standard deviation (floored at `std_floor`) over
+//!   the training split only, stored with the checkpoint.
+//! * **Split by episode**, per instruction: each instruction keeps `val_fraction` of its
+//!   episodes (at least one when it has two or more) for validation — never frames of one
+//!   episode on both sides.
+//! * **Bad files** (unfinished recording, missing channel, undecodable message, a robot spec
+//!   that differs from the others) are reported by name and skipped, or rejected, per
+//!   [`BadFiles`]. Nothing is dropped silently.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use bilat_schemas::cdr::decode;
+use bilat_schemas::episode::read_messages;
+use bilat_schemas::keys::Stream;
+use bilat_schemas::msg::{EpisodeMeta, Image, JointState, StringMsg};
+use bilat_schemas::robot::RobotSpec;
+use serde::{Deserialize, Serialize};
+
+use crate::BrainError;
+
+/// What to do with a file that cannot be used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum BadFiles {
+    /// Report it by name and go on without it.
+    #[default]
+    Skip,
+    /// Stop with an error naming it.
+    Reject,
+}
+
+/// How samples are cut from the recordings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DatasetConfig {
+    /// Action chunk length [camera-rate steps]. Default 20.
+    pub chunk: usize,
+    /// Use DABI (all phase offsets). Off: only phase 0 (plain downsampling). Default on.
+    pub dabi: bool,
+    /// Share of each instruction's episodes held out for validation. Default 0.34.
+    pub val_fraction: f64,
+    /// Bad-file policy. Default skip.
+    pub bad_files: BadFiles,
+    /// Smallest standard deviation used for normalisation [units of the dimension]. Default 0.01.
+    pub std_floor: f32,
+}
+
+impl Default for DatasetConfig {
+    fn default() -> Self {
+        Self {
+            chunk: 20,
+            dabi: true,
+            val_fraction: 0.34,
+            bad_files: BadFiles::Skip,
+            std_floor: 0.01,
+        }
+    }
+}
+
+/// Per-dimension mean and standard deviation of the follower state and the leader action.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalization {
+    /// Mean of the state vector.
+    pub state_mean: Vec<f32>,
+    /// Standard deviation of the state vector (floored).
+    pub state_std: Vec<f32>,
+    /// Mean of the action vector.
+    pub action_mean: Vec<f32>,
+    /// Standard deviation of the action vector (floored).
+    pub action_std: Vec<f32>,
+}
+
+impl Normalization {
+    /// `(x − mean) / std` in place.
+    pub fn normalize_state(&self, x: &mut [f32]) {
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = (*v - self.state_mean[i]) / self.state_std[i];
+        }
+    }
+
+    /// `(x − mean) / std` in place.
+    pub fn normalize_action(&self, x: &mut [f32]) {
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = (*v - self.action_mean[i]) / self.action_std[i];
+        }
+    }
+
+    /// `x·std + mean` in place.
+    pub fn denormalize_action(&self, x: &mut [f32]) {
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = *v * self.action_std[i] + self.action_mean[i];
+        }
+    }
+}
+
+/// One recorded episode, decoded.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    /// The file.
+    pub path: PathBuf,
+    /// The instruction.
+    pub instruction: String,
+    /// The recorded robot spec.
+    pub spec: RobotSpec,
+    /// Camera names in order.
+    pub cameras: Vec<String>,
+    /// Frame width [px].
+    pub width: usize,
+    /// Frame height [px].
+    pub height: usize,
+    /// Joint ticks per camera frame (r).
+    pub ticks_per_frame: usize,
+    /// Follower state per joint tick, `state_dim` values each.
+    pub follower: Vec<f32>,
+    /// Leader state per joint tick.
+    pub leader: Vec<f32>,
+    /// Images per frame: `cameras × height × width × 3` bytes each (rgb8).
+    pub frames: Vec<Vec<u8>>,
+}
+
+impl Episode {
+    /// Values per state vector (3 × joints).
+    pub fn state_dim(&self) -> usize {
+        self.spec.state_dim()
+    }
+
+    /// Joint ticks recorded.
+    pub fn ticks(&self) -> usize {
+        self.follower.len() / self.state_dim().max(1)
+    }
+}
+
+fn state_vector(js: &JointState, dof: usize, out: &mut Vec<f32>) -> Result<(), String> {
+    if js.position.len() != dof || js.velocity.len() != dof || js.effort.len() != dof {
+        return Err(format!(
+            "a JointState has {}/{}/{} position/velocity/effort values, the robot spec has {dof} joints",
+            js.position.len(),
+            js.velocity.len(),
+            js.effort.len()
+        ));
+    }
+    out.extend(js.position.iter().map(|v| *v as f32));
+    out.extend(js.velocity.iter().map(|v| *v as f32));
+    out.extend(js.effort.iter().map(|v| *v as f32));
+    Ok(())
+}
+
+/// Loads one episode; the error text says what is wrong with the file.
+pub fn load_episode(path: &Path) -> Result<Episode, BrainError> {
+    let mut meta: Option<EpisodeMeta> = None;
+    let mut instruction: Option<String> = None;
+    let mut follower_msgs: Vec<JointState> = Vec::new();
+    let mut leader_msgs: Vec<JointState> = Vec::new();
+    // Images by frame stamp, then camera topic.
+    let mut images: BTreeMap<u64, BTreeMap<String, Image>> = BTreeMap::new();
+    let outcome = read_messages::<BrainError>(path, |m| {
+        match Stream::parse_topic(m.topic) {
+            Some(Stream::FollowerJointState) => follower_msgs.push(decode(m.data)?),
+            Some(Stream::LeaderJointState) => leader_msgs.push(decode(m.data)?),
+            Some(Stream::EpisodeMeta) => meta = Some(decode(m.data)?),
+            Some(Stream::Instruction) => instruction = Some(decode::<StringMsg>(m.data)?.data),
+            Some(Stream::Camera(name)) => {
+                images
+                    .entry(m.log_time_ns)
+                    .or_default()
+                    .insert(name, decode(m.data)?);
+            }
+            _ => {}
+        }
+        Ok(())
+    })?;
+    let bad = |why: String| BrainError::Dataset(format!("{}: {why}", path.display()));
+    if let Some(t) = outcome.truncated {
+        return Err(bad(format!("the recording is incomplete ({t})")));
+    }
+    let meta =
+        meta.ok_or_else(|| bad("no /episode/meta channel (not a bilat-edge recording?)".into()))?;
+    if !meta.finished {
+        return Err(bad(
+            "the episode metadata was never finalised (the recorder stopped early)".into(),
+        ));
+    }
+    let spec: RobotSpec = serde_json::from_str(&meta.robot_spec_json)
+        .map_err(|e| bad(format!("its robot spec is not valid JSON: {e}")))?;
+    let dof = spec.dof();
+    if follower_msgs.is_empty() || leader_msgs.is_empty() {
+        return Err(bad("no follower or leader joint states".into()));
+    }
+    let ratio = meta.joint_rate_hz / meta.camera_rate_hz;
+    if !(ratio >= 1.0 && (ratio - ratio.round()).abs() < 1e-6) {
+        return Err(bad(format!(
+            "joint rate {} Hz is not a whole multiple of the camera rate {} Hz",
+            meta.joint_rate_hz, meta.camera_rate_hz
+        )));
+    }
+    let ticks = follower_msgs.len().min(leader_msgs.len());
+    let mut follower = Vec::with_capacity(ticks * 3 * dof);
+    let mut leader = Vec::with_capacity(ticks * 3 * dof);
+    for k in 0..ticks {
+        state_vector(&follower_msgs[k], dof, &mut follower).map_err(&bad)?;
+        state_vector(&leader_msgs[k], dof, &mut leader).map_err(&bad)?;
+    }
+    let (width, height) = (meta.camera_width as usize, meta.camera_height as usize);
+    let mut frames = Vec::with_capacity(images.len());
+    for (stamp, by_camera) in &images {
+        let mut frame = Vec::with_capacity(meta.camera_names.len() * width * height * 3);
+        for cam in &meta.camera_names {
+            let img = by_camera.get(cam).ok_or_else(|| {
+                bad(format!(
+                    "camera {cam} has no frame at {:.3} s",
+                    *stamp as f64 / 1e9
+                ))
+            })?;
+            if img.width as usize != width
+                || img.height as usize != height
+                || img.encoding != "rgb8"
+            {
+                return Err(bad(format!(
+                    "camera {cam}: a {}x{} {} frame, the metadata says {width}x{height} rgb8",
+                    img.width, img.height, img.encoding
+                )));
+            }
+            frame.extend_from_slice(&img.data);
+        }
+        frames.push(frame);
+    }
+    if frames.is_empty() {
+        return Err(bad("no camera frames".into()));
+    }
+    Ok(Episode {
+        path: path.to_owned(),
+        instruction: instruction.unwrap_or(meta.instruction),
+        spec,
+        cameras: meta.camera_names,
+        width,
+        height,
+        ticks_per_frame: ratio.round() as usize,
+        follower,
+        leader,
+        frames,
+    })
+}
+
+/// One DABI sequence at the camera rate.
+#[derive(Debug, Clone)]
+pub struct Sequence {
+    /// Index of the episode in [`Dataset::episodes`].
+    pub episode: usize,
+    /// Index into [`Dataset::instructions`].
+    pub instruction: usize,
+    /// Phase offset p (joint ticks).
+    pub phase: usize,
+    /// Steps in this sequence.
+    pub len: usize,
+}
+
+/// The training and validation data of a folder of recordings.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// The robot spec every episode shares.
+    pub spec: RobotSpec,
+    /// Episodes (decoded, shared by their sequences).
+    pub episodes: Vec<Arc<Episode>>,
+    /// Distinct instructions, sorted.
+    pub instructions: Vec<String>,
+    /// Training sequences.
+    pub train: Vec<Sequence>,
+    /// Validation sequences.
+    pub val: Vec<Sequence>,
+    /// Normalisation from the training split.
+    pub norm: Normalization,
+    /// Files that were skipped, with the reason.
+    pub skipped: Vec<(PathBuf, String)>,
+    /// The configuration used.
+    pub config: DatasetConfig,
+}
+
+/// One sample, normalised.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    /// Follower state at t, `state_dim` values.
+    pub state: Vec<f32>,
+    /// Images at t: `cameras × 3 × H × W`, f32 in [0, 1] (channel-first).
+    pub images: Vec<f32>,
+    /// Index into [`Dataset::instructions`].
+    pub instruction: usize,
+    /// Leader states t..t+chunk, `chunk × state_dim`.
+    pub actions: Vec<f32>,
+    /// 1.0 where the action is past the end of the episode (padding), else 0.0; `chunk` values.
+    pub action_pad: Vec<f32>,
+}
+
+/// The `.mcap` files in a folder (sorted), or the file itself.
+pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, BrainError> {
+    let io = |source| BrainError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    if path.is_file() {
+        return Ok(vec![path.to_owned()]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(io)?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(BrainError::Dataset(format!(
+            "{} holds no .mcap recordings (collect some with `bilat-edge collect --out {}`)",
+            path.display(),
+            path.display()
+        )));
+    }
+    Ok(files)
+}
+
+impl Dataset {
+    /// Loads every recording under `paths` (folders or files).
+    pub fn load(paths: &[PathBuf], config: DatasetConfig) -> Result<Self, BrainError> {
+        if config.chunk == 0 {
+            return Err(BrainError::Config("chunk must be at least 1".into()));
+        }
+        if !(0.0..1.0).contains(&config.val_fraction) {
+            return Err(BrainError::Config(format!(
+                "val_fraction = {}: must be in [0, 1)",
+                config.val_fraction
+            )));
+        }
+        let mut files = Vec::new();
+        for p in paths {
+            files.extend(episode_files(p)?);
+        }
+        let mut episodes: Vec<Arc<Episode>> = Vec::new();
+        let mut skipped = Vec::new();
+        for f in files {
+            let result = load_episode(&f).and_then(|e| match episodes.first() {
+                Some(first) if first.spec != e.spec || first.cameras != e.cameras || (first.width, first.height) != (e.width, e.height) => {
+                    Err(BrainError::Dataset(format!(
+                        "{}: robot {} with cameras {:?} at {}x{} differs from {} ({} with {:?} at {}x{})",
+                        f.display(),
+                        e.spec.model,
+                        e.cameras,
+                        e.width,
+                        e.height,
+                        first.path.display(),
+                        first.spec.model,
+                        first.cameras,
+                        first.width,
+                        first.height
+                    )))
+                }
+                _ => Ok(e),
+            });
+            match result {
+                Ok(e) => episodes.push(Arc::new(e)),
+                Err(e) if config.bad_files == BadFiles::Skip => {
+                    tracing::warn!("skipping {}: {e}", f.display());
+                    skipped.push((f, e.to_string()));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        let Some(first) = episodes.first() else {
+            return Err(BrainError::Dataset(format!(
+                "no usable recording; skipped: {}",
+                skipped
+                    .iter()
+                    .map(|(p, why)| format!("{} ({why})", p.display()))
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            )));
+        };
+        let spec = first.spec.clone();
+        let mut instructions: Vec<String> =
+            episodes.iter().map(|e| e.instruction.clone()).collect();
+        instructions.sort();
+        instructions.dedup();
+
+        // Split by episode, per instruction.
+        let mut val_episode = vec![false; episodes.len()];
+        for instr in &instructions {
+            let mine: Vec<usize> = (0..episodes.len())
+                .filter(|&i| &episodes[i].instruction == instr)
+                .collect();
+            let n_val = if mine.len() >= 2 {
+                ((mine.len() as f64 * config.val_fraction).round() as usize)
+                    .clamp(usize::from(config.val_fraction > 0.0), mine.len() - 1)
+            } else {
+                0
+            };
+            for &i in mine.iter().rev().take(n_val) {
+                val_episode[i] = true;
+            }
+        }
+        let mut train = Vec::new();
+        let mut val = Vec::new();
+        for (i, e) in episodes.iter().enumerate() {
+            let instruction = instructions
+                .iter()
+                .position(|s| *s == e.instruction)
+                .unwrap_or(0);
+            let phases = if config.dabi { e.ticks_per_frame } else { 1 };
+            for phase in 0..phases {
+                // Step k uses joint tick k·r + phase and frame k.
+                let len = e
+                    .frames
+                    .len()
+                    .min((e.ticks().saturating_sub(phase)).div_ceil(e.ticks_per_frame));
+                if len == 0 {
+                    continue;
+                }
+                let s = Sequence {
+                    episode: i,
+                    instruction,
+                    phase,
+                    len,
+                };
+                if val_episode[i] {
+                    val.push(s)
+                } else {
+                    train.push(s)
+                }
+            }
+        }
+        if train.is_empty() {
+            return Err(BrainError::Dataset(
+                "no training sequences (every episode was held out?)".into(),
+            ));
+        }
+        let norm = normalization(&episodes, &train, config.std_floor);
+        Ok(Self {
+            spec,
+            episodes,
+            instructions,
+            train,
+            val,
+            norm,
+            skipped,
+            config,
+        })
+    }
+
+    /// Values per state (and per action step).
+    pub fn state_dim(&self) -> usize {
+        self.spec.state_dim()
+    }
+
+    /// Cameras.
+    pub fn cameras(&self) -> usize {
+        self.episodes[0].cameras.len()
+    }
+
+    /// (height, width) of the frames.
+    pub fn image_size(&self) -> (usize, usize) {
+        (self.episodes[0].height, self.episodes[0].width)
+    }
+
+    /// Number of samples in a split: every step of every sequence.
+    pub fn len(&self, val: bool) -> usize {
+        self.split(val).iter().map(|s| s.len).sum()
+    }
+
+    /// Whether a split is empty.
+    pub fn is_empty(&self, val: bool) -> bool {
+        self.len(val) == 0
+    }
+
+    fn split(&self, val: bool) -> &[Sequence] {
+        if val { &self.val } else { &self.train }
+    }
+
+    /// Sample `index` of a split (0..len), normalised.
+    pub fn sample(&self, val: bool, index: usize) -> Sample {
+        let mut i = index;
+        let seqs = self.split(val);
+        let mut seq = &seqs[0];
+        for s in seqs {
+            if i < s.len {
+                seq = s;
+                break;
+            }
+            i -= s.len;
+        }
+        self.sample_at(seq, i.min(seq.len - 1))
+    }
+
+    /// The sample at step `t` of a sequence.
+    pub fn sample_at(&self, seq: &Sequence, t: usize) -> Sample {
+        let e = &self.episodes[seq.episode];
+        let d = self.state_dim();
+        let r = e.ticks_per_frame;
+        let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
+        let mut state = e.follower[tick(t) * d..(tick(t) + 1) * d].to_vec();
+        self.norm.normalize_state(&mut state);
+        let chunk = self.config.chunk;
+        let mut actions = Vec::with_capacity(chunk * d);
+        let mut action_pad = Vec::with_capacity(chunk);
+        for k in t..t + chunk {
+            let (kk, pad) = if k < seq.len {
+                (k, 0.0)
+            } else {
+                (seq.len - 1, 1.0)
+            };
+            let mut a = e.leader[tick(kk) * d..(tick(kk) + 1) * d].to_vec();
+            self.norm.normalize_action(&mut a);
+            actions.extend_from_slice(&a);
+            action_pad.push(pad);
+        }
+        Sample {
+            state,
+            images: images_chw(e, t),
+            instruction: seq.instruction,
+            actions,
+            action_pad,
+        }
+    }
+}
+
+/// Frame `t` of an episode as `cameras × 3 × H × W` f32 in [0, 1].
+pub fn images_chw(e: &Episode, t: usize) -> Vec<f32> {
+    let frame = &e.frames[t.min(e.frames.len() - 1)];
+    let (h, w) = (e.height, e.width);
+    let mut out = vec![0.0; e.cameras.len() * 3 * h * w];
+    for c in 0..e.cameras.len() {
+        for y in 0..h {
+            for x in 0..w {
+                let src = ((c * h + y) * w + x) * 3;
+                for ch in 0..3 {
+                    out[((c * 3 + ch) * h + y) * w + x] = f32::from(frame[src + ch]) / 255.0;
+                }
+            }
+        }
+    }
+    out
+}
+
+fn normalization(episodes: &[Arc<Episode>], train: &[Sequence], floor: f32) -> Normalization {
+    let d = episodes[0].state_dim();
+    let stats = |pick: &dyn Fn(&Episode) -> &[f32]| {
+        let (mut sum, mut sq, mut n) = (vec![0.0_f64; d], vec![0.0_f64; d], 0.0_f64);
+        for s in train {
+            let e = &episodes[s.episode];
+            let data = pick(e);
+            for k in 0..s.len {
+                let tick = (k * e.ticks_per_frame + s.phase).min(e.ticks() - 1);
+                for i in 0..d {
+                    let v = f64::from(data[tick * d + i]);
+                    sum[i] += v;
+                    sq[i] += v * v;
+                }
+                n += 1.0;
+            }
+        }
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std: Vec<f32> = (0..d)
+            .map(|i| ((sq[i] / n - (sum[i] / n).powi(2)).max(0.0).sqrt() as f32).max(floor))
+            .collect();
+        (mean, std)
+    };
+    let (state_mean, state_std) = stats(&|e| &e.follower);
+    let (action_mean, action_std) = stats(&|e| &e.leader);
+    Normalization {
+        state_mean,
+        state_std,
+        action_mean,
+        action_std,
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use bilat_schemas::cdr::{RosMessage, encode};
+    use bilat_schemas::msg::{Header, Time};
+    use std::collections::BTreeMap as Map;
+
+    /// Writes a synthetic recording: follower θ of joint 0 = tick + offset, leader θ of joint 0 =
+    /// tick + offset + 0.5, every pixel of frame k = k mod 256.
+    pub(crate) fn write_episode(
+        path: &Path,
+        instruction: &str,
+        ticks: usize,
+        offset: f64,
+        finished: bool,
+    ) {
+        let spec = RobotSpec::open_manipulator_x();
+        let cams = ["overhead".to_owned(), "side".to_owned()];
+        let (w, h) = (8u32, 6u32);
+        let file = std::io::BufWriter::new(std::fs::File::create(path).expect("create"));
+        let mut wr = mcap::WriteOptions::new()
+            .profile("ros2")
+            .create(file)
+            .expect("writer");
+        let channel = |wr: &mut mcap::Writer<_>, topic: &str, name: &str, text: &str| {
+            let schema = wr
+                .add_schema(name, "ros2msg", text.as_bytes())
+                .expect("schema");
+            wr.add_channel(schema, topic, "cdr", &Map::new())
+                .expect("channel")
+        };
+        let ch_f = channel(
+            &mut wr,
+            "/follower/joint_state",
+            JointState::TYPE_NAME,
+            JointState::schema_text(),
+        );
+        let ch_l = channel(
+            &mut wr,
+            "/leader/joint_state",
+            JointState::TYPE_NAME,
+            JointState::schema_text(),
+        );
+        let ch_c: Vec<u16> = cams
+            .iter()
+            .map(|c| {
+                channel(
+                    &mut wr,
+                    &format!("/camera/{c}"),
+                    Image::TYPE_NAME,
+                    Image::schema_text(),
+                )
+            })
+            .collect();
+        let ch_i = channel(
+            &mut wr,
+            "/instruction",
+            StringMsg::TYPE_NAME,
+            StringMsg::schema_text(),
+        );
+        let ch_m = channel(
+            &mut wr,
+            "/episode/meta",
+            EpisodeMeta::TYPE_NAME,
+            EpisodeMeta::schema_text(),
+        );
+        let put = |wr: &mut mcap::Writer<_>, ch: u16, seq: u32, t: u64, data: Vec<u8>| {
+            let header = mcap::records::MessageHeader {
+                channel_id: ch,
+                sequence: seq,
+                log_time: t,
+                publish_time: t,
+            };
+            wr.write_to_known_channel(&header, &data).expect("write");
+        };
+        put(
+            &mut wr,
+            ch_i,
+            0,
+            0,
+            encode(&StringMsg {
+                data: instruction.into(),
+            })
+            .expect("enc"),
+        );
+        let names = spec.joint_names();
+        for k in 0..ticks {
+            let t = k as u64 * 1_000_000;
+            for (ch, extra) in [(ch_f, 0.0), (ch_l, 0.5)] {
+                let mut position = vec![0.1; 5];
+                position[0] = k as f64 + offset + extra;
+                let js = JointState {
+                    header: Header {
+                        stamp: Time::from_nanos(t),
+                        frame_id: String::new(),
+                    },
+                    name: names.clone(),
+                    position,
+                    velocity: vec![0.0; 5],
+                    effort: vec![0.01 * extra; 5],
+                };
+                put(&mut wr, ch, k as u32, t, encode(&js).expect("enc"));
+            }
+            if k % 10 == 0 {
+                for &ch in &ch_c {
+                    let img = Image {
+                        header: Header {
+                            stamp: Time::from_nanos(t),
+                            frame_id: String::new(),
+                        },
+                        height: h,
+                        width: w,
+                        encoding: "rgb8".into(),
+                        is_bigendian: 0,
+                        step: 3 * w,
+                        data: vec![(k / 10 % 256) as u8; (3 * w * h) as usize],
+                    };
+                    put(&mut wr, ch, k as u32, t, encode(&img).expect("enc"));
+                }
+            }
+        }
+        let meta = EpisodeMeta {
+            schema_version: "1".into(),
+            task: "cup-stacking".into(),
+            robot_model: spec.model.clone(),
+            robot_id: "t".into(),
+            instruction: instruction.into(),
+            mode: "teleop".into(),
+            finished,
+            joint_rate_hz: 1000.0,
+            camera_rate_hz: 100.0,
+            camera_names: cams.to_vec(),
+            camera_width: w,
+            camera_height: h,
+            robot_spec_json: serde_json::to_string(&spec).expect("json"),
+            ..EpisodeMeta::default()
+        };
+        put(
+            &mut wr,
+            ch_m,
+            0,
+            ticks as u64 * 1_000_000,
+            encode(&meta).expect("enc"),
+        );
+        wr.finish().expect("finish");
+    }
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("bilat-ds-{name}-{}", std::process::id()));
+        std::fs::remove_dir_all(&d).ok();
+        std::fs::create_dir_all(&d).expect("dir");
+        d
+    }
+
+    #[test]
+    fn dabi_gives_ten_phase_offset_sequences_aligned_with_the_frames() {
+        let d = dir("dabi");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            ..DatasetConfig::default()
+        };
+        let ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        assert_eq!(ds.train.len(), 10);
+        assert!(ds.train.iter().all(|s| s.len == 30));
+        assert_eq!(ds.len(false), 300);
+        let seq = &ds.train[3];
+        let s = ds.sample_at(seq, 7);
+        // θ0 of the follower at tick 7·10 + 3 = 73.
+        let theta = s.state[0] * ds.norm.state_std[0] + ds.norm.state_mean[0];
+        assert!((theta - 73.0).abs() < 1e-3, "{theta}");
+        // Frame 7: every pixel 7/255.
+        assert!(s.images.iter().all(|v| (v - 7.0 / 255.0).abs() < 1e-6));
+        assert_eq!(s.images.len(), 2 * 3 * 6 * 8);
+        // Actions: leader θ0 at ticks 73, 83, 93, 103 (+0.5).
+        let mut a = s.actions.clone();
+        for step in a.chunks_mut(15) {
+            ds.norm.denormalize_action(step);
+        }
+        for (k, step) in a.chunks(15).enumerate() {
+            assert!(
+                (step[0] - (73.0 + 10.0 * k as f32 + 0.5)).abs() < 1e-3,
+                "{k}: {}",
+                step[0]
+            );
+        }
+        assert_eq!(s.action_pad, vec![0.0; 4]);
+        // The chunk runs past the end: padded and marked.
+        let last = ds.sample_at(seq, 28);
+        assert_eq!(last.action_pad, vec![0.0, 0.0, 1.0, 1.0]);
+        // Without DABI: one sequence.
+        let ds1 = Dataset::load(
+            std::slice::from_ref(&d),
+            DatasetConfig {
+                dabi: false,
+                val_fraction: 0.0,
+                ..DatasetConfig::default()
+            },
+        )
+        .expect("load");
+        assert_eq!(ds1.train.len(), 1);
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn split_is_by_episode_per_instruction_and_stats_come_from_training_only() {
+        let d = dir("split");
+        for i in 0..3 {
+            write_episode(
+                &d.join(format!("soft{i}.mcap")),
+                "softly grasp the cup",
+                100,
+                1000.0 * i as f64,
+                true,
+            );
+            write_episode(
+                &d.join(format!("strong{i}.mcap")),
+                "strongly grasp the cup",
+                100,
+                1000.0 * i as f64,
+                true,
+            );
+        }
+        let ds = Dataset::load(std::slice::from_ref(&d), DatasetConfig::default()).expect("load");
+        assert_eq!(
+            ds.instructions,
+            vec![
+                "softly grasp the cup".to_owned(),
+                "strongly grasp the cup".to_owned()
+            ]
+        );
+        let train_eps: std::collections::BTreeSet<usize> =
+            ds.train.iter().map(|s| s.episode).collect();
+        let val_eps: std::collections::BTreeSet<usize> = ds.val.iter().map(|s| s.episode).collect();
+        assert!(train_eps.is_disjoint(&val_eps));
+        assert_eq!(val_eps.len(), 2, "one held-out episode per instruction");
+        let val_instr: std::collections::BTreeSet<usize> =
+            ds.val.iter().map(|s| s.instruction).collect();
+        assert_eq!(val_instr.len(), 2);
+        // Held out: the last (offset 2000) of each; training mean of θ0 = mean over offsets 0 and 1000.
+        let expected = 500.0 + 49.5; // mean of offsets 0 and 1000, plus the mean tick
+        assert!(
+            (ds.norm.state_mean[0] - expected).abs() < 1.0,
+            "{}",
+            ds.norm.state_mean[0]
+        );
+        // A constant dimension gets the floor, not zero.
+        assert_eq!(ds.norm.state_std[5], 0.01);
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    #[test]
+    fn bad_files_are_reported_by_name_and_skipped_or_rejected() {
+        let d = dir("bad");
+        write_episode(&d.join("good.mcap"), "softly grasp the cup", 100, 0.0, true);
+        write_episode(
+            &d.join("unfinished.mcap"),
+            "softly grasp the cup",
+            100,
+            0.0,
+            false,
+        );
+        let full = std::fs::read(d.join("good.mcap")).expect("read");
+        std::fs::write(d.join("truncated.mcap"), &full[..full.len() / 2]).expect("write");
+        std::fs::write(d.join("garbage.mcap"), b"not an mcap file at all").expect("write");
+        let ds = Dataset::load(std::slice::from_ref(&d), DatasetConfig::default()).expect("skips");
+        let names: Vec<String> = ds
+            .skipped
+            .iter()
+            .map(|(p, _)| p.file_name().expect("name").to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(
+            names,
+            vec!["garbage.mcap", "truncated.mcap", "unfinished.mcap"]
+        );
+        assert!(
+            ds.skipped[1].1.contains("incomplete"),
+            "{}",
+            ds.skipped[1].1
+        );
+        assert_eq!(ds.episodes.len(), 1);
+        let e = Dataset::load(
+            std::slice::from_ref(&d),
+            DatasetConfig {
+                bad_files: BadFiles::Reject,
+                ..DatasetConfig::default()
+            },
+        )
+        .expect_err("rejects");
+        assert!(e.to_string().contains("garbage.mcap"), "{e}");
+        let e = Dataset::load(&[d.join("nothing-here")], DatasetConfig::default())
+            .expect_err("missing");
+        assert!(e.to_string().contains("nothing-here"), "{e}");
+        std::fs::remove_dir_all(&d).ok();
+    }
+}

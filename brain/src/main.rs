@@ -1,0 +1,352 @@
+//! `bilat-brain`: train language-conditioned ACT policies from bilateral demonstrations.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context as _;
+use bilat_brain::act::ActConfig;
+use bilat_brain::checkpoint;
+use bilat_brain::dataset::{BadFiles, Dataset, DatasetConfig};
+use bilat_brain::text::{self, EmbeddingCache, EncoderConfig, EncoderKind};
+use bilat_brain::train::{self, Event, TrainConfig};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// Bi-LAT brain: datasets with DABI from bilat-edge recordings, a language-conditioned ACT
+/// policy (candle, CPU), text encoders, training and offline evaluation.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Named model configurations.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Preset {
+    /// Small: trains the demo in minutes on 2 CPU cores (the default).
+    Cpu,
+    /// The paper's configuration (hidden 512, 4/7 layers, ResNet-18, 240×320).
+    Paper,
+}
+
+#[derive(clap::Args, Debug)]
+struct EncoderArgs {
+    /// Text encoder. `hashed` is embedded (no files); `none` is Bi-ACT (no language).
+    #[arg(long, value_enum, default_value = "hashed")]
+    encoder: EncoderKind,
+    /// Hugging Face model folder (config.json, model.safetensors, tokenizer.json); default: the
+    /// local Hugging Face cache.
+    #[arg(long)]
+    encoder_dir: Option<PathBuf>,
+    /// Prompt template, `{}` = the instruction (default: the encoder's own).
+    #[arg(long)]
+    prompt_template: Option<String>,
+}
+
+impl EncoderArgs {
+    fn config(&self) -> EncoderConfig {
+        let mut c = EncoderConfig::new(self.encoder);
+        c.model_dir.clone_from(&self.encoder_dir);
+        if let Some(t) = &self.prompt_template {
+            c.prompt_template.clone_from(t);
+        }
+        c
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Train a policy from recordings (folders of .mcap or files).
+    Train {
+        /// Recordings: folders or .mcap files (repeatable).
+        #[arg(long, required = true)]
+        data: Vec<PathBuf>,
+        #[command(flatten)]
+        encoder: EncoderArgs,
+        /// Model configuration.
+        #[arg(long, value_enum, default_value = "cpu")]
+        config: Preset,
+        /// Output checkpoint folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 600)]
+        steps: u64,
+        /// Validate every N steps.
+        #[arg(long, default_value_t = 100)]
+        eval_every: u64,
+        /// Checkpoint every N steps.
+        #[arg(long, default_value_t = 200)]
+        checkpoint_every: u64,
+        /// Resume from the checkpoint in --out (weights and step; optimiser moments restart).
+        #[arg(long)]
+        resume: bool,
+        /// Skip unusable recordings (reported) or reject them.
+        #[arg(long, value_enum, default_value = "skip")]
+        bad_files: BadFiles,
+        /// Disable DABI (use one downsampled sequence per demonstration).
+        #[arg(long)]
+        no_dabi: bool,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Which text encoders are available here, and from where.
+    Encoders,
+    /// Embed instructions and print their cosine similarities.
+    Embed {
+        #[command(flatten)]
+        encoder: EncoderArgs,
+        /// Instructions.
+        #[arg(required = true)]
+        texts: Vec<String>,
+    },
+    /// Validation L1 (z = 0) of a checkpoint on recordings it has not seen.
+    EvalOffline {
+        /// Checkpoint folder.
+        #[arg(long)]
+        model: PathBuf,
+        /// Recordings.
+        #[arg(long, required = true)]
+        data: Vec<PathBuf>,
+        /// Hugging Face model folder of the checkpoint's encoder, if it is not in the cache.
+        #[arg(long)]
+        encoder_dir: Option<PathBuf>,
+        /// Samples evaluated (evenly spaced over all recordings).
+        #[arg(long, default_value_t = 512)]
+        samples: usize,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Train {
+            data,
+            encoder,
+            config,
+            out,
+            steps,
+            eval_every,
+            checkpoint_every,
+            resume,
+            bad_files,
+            no_dabi,
+            seed,
+        } => {
+            let act = match config {
+                Preset::Cpu => ActConfig::cpu(),
+                Preset::Paper => ActConfig::paper(),
+            };
+            let ds_cfg = DatasetConfig {
+                chunk: act.chunk,
+                dabi: !no_dabi,
+                bad_files,
+                ..DatasetConfig::default()
+            };
+            let ds = Dataset::load(&data, ds_cfg)?;
+            for (p, why) in &ds.skipped {
+                eprintln!("skipped {}: {why}", p.display());
+            }
+            println!(
+                "data: {} episodes ({} instructions: {}), {} training / {} validation samples{}",
+                ds.episodes.len(),
+                ds.instructions.len(),
+                ds.instructions
+                    .iter()
+                    .map(|s| format!("{s:?}"))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                ds.len(false),
+                ds.len(true),
+                if ds.config.dabi { " (DABI ×10)" } else { "" }
+            );
+            let enc = text::load(&encoder.config())?;
+            let mut cache = EmbeddingCache::new(enc);
+            println!(
+                "encoder: {} ({}), {} dims",
+                cache.identity().name,
+                cache.identity().source,
+                cache.dim()
+            );
+            let stop = Arc::new(AtomicBool::new(false));
+            {
+                let stop = stop.clone();
+                ctrlc::set_handler(move || {
+                    eprintln!("\nstopping after this step; writing a checkpoint …");
+                    stop.store(true, Ordering::Relaxed);
+                })
+                .context("cannot install the Ctrl-C handler")?;
+            }
+            let cfg = TrainConfig {
+                steps,
+                eval_every,
+                checkpoint_every,
+                seed,
+                resume,
+                ..TrainConfig::default()
+            };
+            let bar = ProgressBar::new(steps);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "[{elapsed_precise}] {bar:30} {pos}/{len} steps (ETA {eta}) {msg}",
+                )
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+            );
+            let mut last_val = String::new();
+            let report =
+                train::train(&ds, &act, &mut cache, &cfg, &out, &stop, &mut |e| match e {
+                    Event::Step {
+                        step,
+                        l1,
+                        kl,
+                        samples_per_s,
+                    } => {
+                        bar.set_position(step);
+                        bar.set_message(format!(
+                            "l1 {l1:.4} kl {kl:.4} {samples_per_s:.1} samples/s{last_val}"
+                        ));
+                    }
+                    Event::Eval { step, val_l1 } => {
+                        last_val = format!(" val {val_l1:.4}");
+                        if bar.is_hidden() {
+                            println!("step {step}: validation L1 {val_l1:.4}");
+                        }
+                    }
+                    Event::Saved { .. } => {}
+                })?;
+            bar.finish_and_clear();
+            println!(
+                "{} after {} steps: validation L1 {} → {}; checkpoint in {}",
+                if report.interrupted {
+                    "stopped"
+                } else {
+                    "done"
+                },
+                report.steps,
+                report
+                    .first_val_l1
+                    .map_or("-".into(), |v| format!("{v:.4}")),
+                report.last_val_l1.map_or("-".into(), |v| format!("{v:.4}")),
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Encoders => {
+            for a in text::available() {
+                println!(
+                    "{:<11} {}  {}",
+                    format!("{:?}", a.kind).to_lowercase(),
+                    match (&a.found, a.kind.needs_files()) {
+                        (Some(p), _) => format!("found: {}", p.display()),
+                        (None, false) => "available".to_owned(),
+                        (None, true) => "not found".to_owned(),
+                    },
+                    a.note
+                );
+                if a.found.is_none() && !a.looked.is_empty() {
+                    for l in &a.looked {
+                        println!("              looked in {}", l.display());
+                    }
+                }
+            }
+            Ok(())
+        }
+        Command::Embed { encoder, texts } => {
+            let mut enc = text::load(&encoder.config())?;
+            let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+            let v = enc.embed(&refs)?;
+            println!(
+                "encoder {} ({}), {} dims; cosine similarity:",
+                enc.identity().name,
+                enc.identity().source,
+                enc.dim()
+            );
+            for (i, a) in texts.iter().enumerate() {
+                let row: Vec<String> = (0..texts.len())
+                    .map(|j| format!("{:6.3}", text::cosine(&v[i], &v[j])))
+                    .collect();
+                println!("  {:<32} {}", a, row.join(" "));
+            }
+            Ok(())
+        }
+        Command::EvalOffline {
+            model,
+            data,
+            encoder_dir,
+            samples,
+        } => {
+            let device = candle_core::Device::Cpu;
+            let policy = checkpoint::load(&model, &device)?;
+            let meta = &policy.meta;
+            let kind = EncoderKind::from_identity_name(&meta.encoder.name).with_context(|| {
+                format!("unknown encoder {} in the checkpoint", meta.encoder.name)
+            })?;
+            let mut ecfg = EncoderConfig::new(kind);
+            ecfg.model_dir = encoder_dir;
+            ecfg.prompt_template
+                .clone_from(&meta.encoder.prompt_template);
+            let enc = text::load(&ecfg)?;
+            meta.check_encoder(enc.identity())?;
+            let mut cache = EmbeddingCache::new(enc);
+            let ds_cfg = DatasetConfig {
+                val_fraction: 0.0,
+                ..meta.dataset.clone()
+            };
+            let mut ds = Dataset::load(&data, ds_cfg)?;
+            if ds.spec != meta.spec {
+                anyhow::bail!(
+                    "the recordings are of robot {}, the policy drives {}",
+                    ds.spec.model,
+                    meta.spec.model
+                );
+            }
+            // Evaluate everything, normalised with the checkpoint's statistics.
+            ds.norm = meta.norm.clone();
+            std::mem::swap(&mut ds.train, &mut ds.val);
+            let l1 = train::validate(&policy.model, &ds, &mut cache, samples, &device)?;
+            println!(
+                "{}: {} episodes, {} of {} samples, L1 (normalised, z = 0) {}",
+                model.display(),
+                ds.episodes.len(),
+                samples.min(ds.len(true)),
+                ds.len(true),
+                l1.map_or("-".into(), |v| format!("{v:.4}"))
+            );
+            let sens = train::instruction_sensitivity(
+                &policy.model,
+                &ds,
+                &mut cache,
+                &meta.norm,
+                true,
+                samples,
+                &device,
+            )?;
+            println!(
+                "predicted grip torque (−τ of the leader gripper, the follower's force reference) on the same observations, by instruction:"
+            );
+            for (instr, tau) in sens {
+                println!("  {instr:<32} {tau:7.4} N·m");
+            }
+            Ok(())
+        }
+    }
+}

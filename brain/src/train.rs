@@ -1,0 +1,326 @@
+//! Training: AdamW on the masked L1 + β·KL loss, validation on held-out episodes with the
+//! inference path (z = 0), periodic checkpoints, resume, clean stop.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::BrainError;
+use crate::act::{Act, ActConfig, Batch};
+use crate::checkpoint::{self, CheckpointMeta, FORMAT_VERSION};
+use crate::dataset::{Dataset, Sample};
+use crate::text::EmbeddingCache;
+
+/// Training loop settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser steps. Default 600.
+    pub steps: u64,
+    /// Validate every this many steps. Default 100.
+    pub eval_every: u64,
+    /// Write a checkpoint every this many steps. Default 200.
+    pub checkpoint_every: u64,
+    /// Validation samples per evaluation (a fixed, evenly spaced subset). Default 128.
+    pub eval_samples: usize,
+    /// Seed of batch sampling and initialisation. Default 0.
+    pub seed: u64,
+    /// Resume from the checkpoint in the output folder, if there is one. Default false.
+    pub resume: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 600,
+            eval_every: 100,
+            checkpoint_every: 200,
+            eval_samples: 128,
+            seed: 0,
+            resume: false,
+        }
+    }
+}
+
+/// What one step or evaluation reports to the caller (progress bars, logs).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Event {
+    /// A training step.
+    Step {
+        /// Step number (1-based).
+        step: u64,
+        /// Masked L1 of the batch.
+        l1: f32,
+        /// KL of the batch.
+        kl: f32,
+        /// Training samples per second (this run).
+        samples_per_s: f64,
+    },
+    /// A validation pass.
+    Eval {
+        /// Step number.
+        step: u64,
+        /// Validation L1 with z = 0.
+        val_l1: f32,
+    },
+    /// A checkpoint was written.
+    Saved {
+        /// Step number.
+        step: u64,
+    },
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainReport {
+    /// Steps done in total (including resumed ones).
+    pub steps: u64,
+    /// Validation L1 before the first step of this run.
+    pub first_val_l1: Option<f32>,
+    /// Validation L1 at the end.
+    pub last_val_l1: Option<f32>,
+    /// Stopped early by the stop flag.
+    pub interrupted: bool,
+}
+
+/// Builds a batch of samples as tensors.
+pub fn make_batch(
+    ds: &Dataset,
+    samples: &[Sample],
+    cache: &mut EmbeddingCache,
+    device: &Device,
+) -> Result<Batch, BrainError> {
+    let b = samples.len();
+    let d = ds.state_dim();
+    let chunk = ds.config.chunk;
+    let (h, w) = ds.image_size();
+    let cams = ds.cameras();
+    let cat = |f: &dyn Fn(&Sample) -> &[f32]| {
+        samples
+            .iter()
+            .flat_map(|s| f(s).iter().copied())
+            .collect::<Vec<f32>>()
+    };
+    let state = Tensor::from_vec(cat(&|s| &s.state), (b, d), device)?;
+    let images = Tensor::from_vec(cat(&|s| &s.images), (b, cams, 3, h, w), device)?;
+    let actions = Tensor::from_vec(cat(&|s| &s.actions), (b, chunk, d), device)?;
+    let action_pad = Tensor::from_vec(cat(&|s| &s.action_pad), (b, chunk), device)?;
+    let language = if cache.dim() == 0 {
+        None
+    } else {
+        let mut v = Vec::with_capacity(b * cache.dim());
+        for s in samples {
+            v.extend_from_slice(cache.get(&ds.instructions[s.instruction])?);
+        }
+        Some(Tensor::from_vec(v, (b, cache.dim()), device)?)
+    };
+    Ok(Batch {
+        state,
+        images,
+        language,
+        actions,
+        action_pad,
+    })
+}
+
+/// Mean masked L1 over validation samples with the inference path (z = 0).
+pub fn validate(
+    model: &Act,
+    ds: &Dataset,
+    cache: &mut EmbeddingCache,
+    n: usize,
+    device: &Device,
+) -> Result<Option<f32>, BrainError> {
+    let total = ds.len(true);
+    if total == 0 {
+        return Ok(None);
+    }
+    let n = n.min(total).max(1);
+    let indices: Vec<usize> = (0..n).map(|k| k * total / n).collect();
+    let (mut sum, mut count) = (0.0_f64, 0.0_f64);
+    for chunk in indices.chunks(16) {
+        let samples: Vec<Sample> = chunk.iter().map(|&i| ds.sample(true, i)).collect();
+        let batch = make_batch(ds, &samples, cache, device)?;
+        let pred = model.predict(&batch.state, &batch.images, batch.language.as_ref())?;
+        let keep = (1.0 - &batch.action_pad)?.unsqueeze(2)?;
+        let err = (pred - &batch.actions)?.abs()?.broadcast_mul(&keep)?;
+        sum += f64::from(err.sum_all()?.to_scalar::<f32>()?);
+        count += f64::from(keep.sum_all()?.to_scalar::<f32>()?) * ds.state_dim() as f64;
+    }
+    Ok(Some((sum / count.max(1.0)) as f32))
+}
+
+/// Trains (or resumes) a policy into `out`.
+pub fn train(
+    ds: &Dataset,
+    act: &ActConfig,
+    cache: &mut EmbeddingCache,
+    cfg: &TrainConfig,
+    out: &Path,
+    stop: &Arc<AtomicBool>,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<TrainReport, BrainError> {
+    let device = Device::Cpu;
+    let mut act = act.clone();
+    act.cameras = ds.cameras();
+    act.state_dim = ds.state_dim();
+    act.action_dim = ds.state_dim();
+    act.language_dim = cache.dim();
+    act.chunk = ds.config.chunk;
+    (act.image_height, act.image_width) = ds.image_size();
+    act.validate()?;
+    let mut meta = CheckpointMeta {
+        format_version: FORMAT_VERSION,
+        act: act.clone(),
+        norm: ds.norm.clone(),
+        encoder: cache.identity().clone(),
+        spec: ds.spec.clone(),
+        cameras: ds.episodes[0].cameras.clone(),
+        instructions: ds.instructions.clone(),
+        dataset: ds.config.clone(),
+        step: 0,
+        val_l1: None,
+    };
+    meta.validate()?;
+    let (model, varmap, start) = if cfg.resume && out.join(checkpoint::META).exists() {
+        let p = checkpoint::load(out, &device)?;
+        if p.meta.act != act || p.meta.spec != meta.spec {
+            return Err(BrainError::Checkpoint(format!(
+                "cannot resume {}: it was trained with another model config or robot; use a new --out",
+                out.display()
+            )));
+        }
+        p.meta.check_encoder(&meta.encoder)?;
+        (p.model, p.varmap, p.meta.step)
+    } else {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        (Act::new(&act, vb)?, varmap, 0)
+    };
+    let mut opt = AdamW::new(
+        crate::act::trainable_vars(&varmap)
+            .into_iter()
+            .map(|(_, v)| v)
+            .collect(),
+        ParamsAdamW {
+            lr: act.lr,
+            weight_decay: act.weight_decay,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ start);
+    let first_val_l1 = validate(&model, ds, cache, cfg.eval_samples, &device)?;
+    let mut last_val_l1 = first_val_l1;
+    let n_train = ds.len(false);
+    let mut order: Vec<usize> = (0..n_train).collect();
+    order.shuffle(&mut rng);
+    let mut cursor = 0;
+    let t0 = Instant::now();
+    let mut step = start;
+    let mut interrupted = false;
+    while step < cfg.steps {
+        if stop.load(Ordering::Relaxed) {
+            interrupted = true;
+            break;
+        }
+        let mut samples = Vec::with_capacity(act.batch);
+        for _ in 0..act.batch {
+            if cursor == order.len() {
+                order.shuffle(&mut rng);
+                cursor = 0;
+            }
+            samples.push(ds.sample(false, order[cursor]));
+            cursor += 1;
+        }
+        let batch = make_batch(ds, &samples, cache, &device)?;
+        let loss = model.loss(&batch, true)?;
+        opt.backward_step(&loss.total)?;
+        step += 1;
+        let done = (step - start) as f64 * act.batch as f64;
+        on_event(Event::Step {
+            step,
+            l1: loss.l1,
+            kl: loss.kl,
+            samples_per_s: done / t0.elapsed().as_secs_f64().max(1e-9),
+        });
+        if step % cfg.eval_every == 0 || step == cfg.steps {
+            last_val_l1 = validate(&model, ds, cache, cfg.eval_samples, &device)?;
+            if let Some(v) = last_val_l1 {
+                on_event(Event::Eval { step, val_l1: v });
+            }
+        }
+        if step % cfg.checkpoint_every == 0 || step == cfg.steps {
+            meta.step = step;
+            meta.val_l1 = last_val_l1;
+            checkpoint::save(out, &varmap, &meta)?;
+            on_event(Event::Saved { step });
+        }
+    }
+    if interrupted {
+        meta.step = step;
+        meta.val_l1 = last_val_l1;
+        checkpoint::save(out, &varmap, &meta)?;
+        on_event(Event::Saved { step });
+    }
+    Ok(TrainReport {
+        steps: step,
+        first_val_l1,
+        last_val_l1,
+        interrupted,
+    })
+}
+
+/// Mean predicted grip torque [N·m] — minus the leader gripper's τ, which is the force the
+/// follower is driven to under 4ch control — per instruction on the *same* observations: every
+/// sample of the split is run once with each instruction's embedding swapped in. A policy that
+/// listens to language predicts different grip forces; Bi-ACT (no language) cannot.
+pub fn instruction_sensitivity(
+    model: &Act,
+    ds: &Dataset,
+    cache: &mut EmbeddingCache,
+    norm: &crate::dataset::Normalization,
+    val: bool,
+    max_samples: usize,
+    device: &Device,
+) -> Result<Vec<(String, f32)>, BrainError> {
+    let total = ds.len(val);
+    let n = max_samples.min(total);
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let d = ds.state_dim();
+    let dof = ds.spec.dof();
+    let grippers = ds.spec.gripper_indices();
+    let mut out = Vec::new();
+    for (k, instr) in ds.instructions.iter().enumerate() {
+        let (mut sum, mut count) = (0.0_f64, 0usize);
+        let indices: Vec<usize> = (0..n).map(|i| i * total / n).collect();
+        for chunk in indices.chunks(16) {
+            let mut samples: Vec<Sample> = chunk.iter().map(|&i| ds.sample(val, i)).collect();
+            for s in &mut samples {
+                s.instruction = k;
+            }
+            let batch = make_batch(ds, &samples, cache, device)?;
+            let pred = model.predict(&batch.state, &batch.images, batch.language.as_ref())?;
+            let pred: Vec<f32> = pred.flatten_all()?.to_vec1()?;
+            for step in pred.chunks(d) {
+                let mut a = step.to_vec();
+                norm.denormalize_action(&mut a);
+                for &g in &grippers {
+                    sum -= f64::from(a[2 * dof + g]);
+                    count += 1;
+                }
+            }
+        }
+        out.push((instr.clone(), (sum / count.max(1) as f64) as f32));
+    }
+    Ok(out)
+}

@@ -1,0 +1,204 @@
+//! Black-box tests of `bilat-brain` on real `bilat-edge` recordings: train (embedded encoder and
+//! Bi-ACT), validation loss falls, checkpoint + resume, offline evaluation, bad files, missing
+//! encoder files.
+#![allow(missing_docs)]
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+mod common;
+use common::{bin, text, tmp};
+
+fn edge(args: &[&str]) -> Output {
+    Command::new(bin("bilat-edge", "bilat-edge"))
+        .args(args)
+        .output()
+        .expect("bilat-edge")
+}
+
+fn brain(args: &[&str]) -> Output {
+    Command::new(bin("bilat-brain", "bilat-brain"))
+        .args(args)
+        .output()
+        .expect("bilat-brain")
+}
+
+fn collect(out: &Path) {
+    for (instruction, seed) in [
+        ("softly grasp the cup", "1"),
+        ("strongly grasp the cup", "11"),
+    ] {
+        let o = edge(&[
+            "collect",
+            "--instruction",
+            instruction,
+            "--episodes",
+            "2",
+            "--seed",
+            seed,
+            "--no-zenoh",
+            "--out",
+            out.to_str().expect("utf8"),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+    }
+}
+
+/// "validation L1 a → b" from the train output.
+fn val_losses(out: &str) -> (f32, f32) {
+    let line = out
+        .lines()
+        .find(|l| l.contains("validation L1"))
+        .expect("summary line");
+    let tail = line.split("validation L1 ").nth(1).expect("losses");
+    let mut parts = tail.split(" → ");
+    let a: f32 = parts.next().expect("first").trim().parse().expect("number");
+    let b: f32 = parts
+        .next()
+        .expect("last")
+        .split(';')
+        .next()
+        .expect("last")
+        .trim()
+        .parse()
+        .expect("number");
+    (a, b)
+}
+
+#[test]
+fn train_resume_and_evaluate_on_recorded_demonstrations() {
+    let dir = tmp("brain");
+    let data = dir.join("data");
+    collect(&data);
+    // A damaged file is reported by name and skipped.
+    std::fs::write(data.join("broken.mcap"), b"garbage").expect("write");
+    let model = dir.join("model");
+    let d = data.to_str().expect("utf8");
+    let m = model.to_str().expect("utf8");
+    let o = brain(&[
+        "train",
+        "--data",
+        d,
+        "--encoder",
+        "hashed",
+        "--out",
+        m,
+        "--steps",
+        "120",
+        "--eval-every",
+        "60",
+        "--checkpoint-every",
+        "60",
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("broken.mcap"), "the bad file is named: {t}");
+    let (first, last) = val_losses(&t);
+    eprintln!("hashed: validation L1 {first} -> {last}");
+    assert!(
+        last < 0.8 * first,
+        "validation L1 falls clearly: {first} -> {last}"
+    );
+    for f in ["model.safetensors", "checkpoint.json"] {
+        assert!(model.join(f).exists(), "{f}");
+    }
+    // Resume continues from step 120.
+    let o = brain(&[
+        "train",
+        "--data",
+        d,
+        "--encoder",
+        "hashed",
+        "--out",
+        m,
+        "--steps",
+        "140",
+        "--eval-every",
+        "20",
+        "--resume",
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("after 140 steps"), "{t}");
+    // Resuming with another encoder is refused.
+    let o = brain(&[
+        "train",
+        "--data",
+        d,
+        "--encoder",
+        "none",
+        "--out",
+        m,
+        "--steps",
+        "150",
+        "--resume",
+    ]);
+    assert!(!o.status.success());
+    // Offline evaluation.
+    let o = brain(&["eval-offline", "--model", m, "--data", d]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(
+        t.contains("L1")
+            && t.contains("softly grasp the cup")
+            && t.contains("strongly grasp the cup"),
+        "{t}"
+    );
+    // Bi-ACT trains too.
+    let o = brain(&[
+        "train",
+        "--data",
+        d,
+        "--encoder",
+        "none",
+        "--out",
+        dir.join("biact").to_str().expect("utf8"),
+        "--steps",
+        "20",
+        "--eval-every",
+        "20",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn missing_encoder_files_and_bad_arguments_are_explained() {
+    let dir = tmp("brain-bad");
+    let o = brain(&[
+        "embed",
+        "--encoder",
+        "siglip",
+        "--encoder-dir",
+        "/nonexistent/siglip",
+        "softly grasp the cup",
+    ]);
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(
+        t.contains("/nonexistent/siglip") && t.contains("hashed"),
+        "{t}"
+    );
+    let o = brain(&[
+        "train",
+        "--data",
+        dir.to_str().expect("utf8"),
+        "--out",
+        dir.join("m").to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no .mcap"), "{}", text(&o));
+    let o = brain(&[
+        "eval-offline",
+        "--model",
+        "/nonexistent/model",
+        "--data",
+        dir.to_str().expect("utf8"),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("/nonexistent/model"), "{}", text(&o));
+    let o = brain(&["embed", "softly grasp the cup", "strongly grasp the cup"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("hashed"), "{}", text(&o));
+    std::fs::remove_dir_all(&dir).ok();
+}
