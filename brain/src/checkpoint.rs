@@ -199,3 +199,141 @@ pub fn load(dir: &Path, device: &Device) -> Result<Policy, BrainError> {
         dir: dir.to_owned(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::act::Backbone;
+    use crate::text::{EncoderConfig, EncoderKind, load as load_encoder};
+
+    fn meta() -> CheckpointMeta {
+        let spec = RobotSpec::open_manipulator_x();
+        let d = spec.state_dim();
+        let encoder = load_encoder(&EncoderConfig::new(EncoderKind::Hashed))
+            .expect("hashed")
+            .identity()
+            .clone();
+        CheckpointMeta {
+            format_version: FORMAT_VERSION,
+            act: ActConfig {
+                hidden: 16,
+                heads: 2,
+                encoder_layers: 1,
+                decoder_layers: 1,
+                cvae_layers: 1,
+                feedforward: 32,
+                chunk: 4,
+                latent: 4,
+                backbone: Backbone::Narrow {
+                    channels: vec![4, 8],
+                },
+                image_height: 16,
+                image_width: 16,
+                cameras: 1,
+                state_dim: d,
+                action_dim: d,
+                language_dim: encoder.dim,
+                ..ActConfig::cpu()
+            },
+            norm: Normalization {
+                state_mean: vec![0.0; d],
+                state_std: vec![1.0; d],
+                action_mean: vec![0.0; d],
+                action_std: vec![1.0; d],
+            },
+            encoder,
+            spec,
+            cameras: vec!["overhead".into()],
+            instructions: vec!["softly grasp the cup".into()],
+            dataset: DatasetConfig::default(),
+            step: 7,
+            val_l1: Some(0.5),
+        }
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("bilat-ckpt-{name}-{}", std::process::id()));
+        std::fs::remove_dir_all(&d).ok();
+        d
+    }
+
+    #[test]
+    fn a_saved_checkpoint_loads_with_identical_predictions() {
+        let dir = tmp("roundtrip");
+        let m = meta();
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+        let model = Act::new(&m.act, vb).expect("model");
+        save(&dir, &varmap, &m).expect("save");
+        let p = load(&dir, &Device::Cpu).expect("load");
+        assert_eq!(p.meta, m);
+        let d = m.spec.state_dim();
+        let state =
+            candle_core::Tensor::ones((1, d), candle_core::DType::F32, &Device::Cpu).expect("t");
+        let images =
+            candle_core::Tensor::full(0.5_f32, (1, 1, 3, 16, 16), &Device::Cpu).expect("t");
+        let lang = candle_core::Tensor::full(0.1_f32, (1, m.encoder.dim), &Device::Cpu).expect("t");
+        let a: Vec<f32> = model
+            .predict(&state, &images, Some(&lang))
+            .expect("p")
+            .flatten_all()
+            .expect("f")
+            .to_vec1()
+            .expect("v");
+        let b: Vec<f32> = p
+            .model
+            .predict(&state, &images, Some(&lang))
+            .expect("p")
+            .flatten_all()
+            .expect("f")
+            .to_vec1()
+            .expect("v");
+        assert_eq!(a, b);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn mismatches_are_refused_with_a_message_that_says_which() {
+        let dir = tmp("mismatch");
+        let m = meta();
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+        let _model = Act::new(&m.act, vb).expect("model");
+        save(&dir, &varmap, &m).expect("save");
+        // Weights of another architecture.
+        let mut other = m.clone();
+        other.act.hidden = 32;
+        std::fs::write(dir.join(META), serde_json::to_string(&other).expect("json"))
+            .expect("write");
+        let e = load(&dir, &Device::Cpu).err().expect("refused").to_string();
+        assert!(e.contains("do not match"), "{e}");
+        // Normalisation for another robot.
+        let mut other = m.clone();
+        other.norm.state_mean.pop();
+        let e = other.validate().expect_err("refused").to_string();
+        assert!(e.contains("state_mean"), "{e}");
+        // Encoder dimension vs language token.
+        let mut other = m.clone();
+        other.act.language_dim = 8;
+        assert!(
+            other
+                .validate()
+                .expect_err("refused")
+                .to_string()
+                .contains("language")
+        );
+        // Another encoder than the one it was trained with.
+        let none = load_encoder(&EncoderConfig::new(EncoderKind::None))
+            .expect("none")
+            .identity()
+            .clone();
+        let e = m.check_encoder(&none).expect_err("refused").to_string();
+        assert!(e.contains("hashed") && e.contains("none"), "{e}");
+        // Not a checkpoint at all.
+        let e = read_meta(Path::new("/nonexistent/ckpt"))
+            .expect_err("missing")
+            .to_string();
+        assert!(e.contains("/nonexistent/ckpt"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -9,6 +9,7 @@ pub mod error;
 pub use error::BrainError;
 
 pub mod act;
+pub mod bench;
 pub mod checkpoint;
 pub mod dataset;
 pub mod text;

@@ -104,6 +104,17 @@ enum Command {
         #[arg(required = true)]
         texts: Vec<String>,
     },
+    /// Inference latency and training throughput of the cpu (and paper) configs, against the
+    /// PyTorch reference when a PyTorch environment exists.
+    Bench {
+        /// Also the paper configuration (slow: minutes).
+        #[arg(long)]
+        paper: bool,
+        /// Python with torch for the reference (default: /root/.cache/bilat-torch-venv, made by
+        /// brain/bench/setup_torch.sh).
+        #[arg(long)]
+        torch: Option<PathBuf>,
+    },
     /// Validation L1 (z = 0) of a checkpoint on recordings it has not seen.
     EvalOffline {
         /// Checkpoint folder.
@@ -250,6 +261,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Bench { paper, torch } => Ok(bilat_brain::bench::run(paper, torch)?),
         Command::Encoders => {
             for a in text::available() {
                 println!(

@@ -48,7 +48,7 @@ fn collect(out: &Path) {
 fn val_losses(out: &str) -> (f32, f32) {
     let line = out
         .lines()
-        .find(|l| l.contains("validation L1"))
+        .find(|l| l.contains("validation L1") && l.contains(" → "))
         .expect("summary line");
     let tail = line.split("validation L1 ").nth(1).expect("losses");
     let mut parts = tail.split(" → ");
