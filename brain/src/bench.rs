@@ -93,7 +93,7 @@ pub fn measure(
     )?;
     let x = batch(cfg, cfg.batch, &dev)?;
     let mut times = Vec::new();
-    for k in 0..train_steps + 1 {
+    for k in 0..=train_steps {
         let t = Instant::now();
         let loss = model.loss(&x, true)?;
         opt.backward_step(&loss.total)?;

@@ -436,9 +436,9 @@ impl Dataset {
                     len,
                 };
                 if val_episode[i] {
-                    val.push(s)
+                    val.push(s);
                 } else {
-                    train.push(s)
+                    train.push(s);
                 }
             }
         }
