@@ -93,6 +93,9 @@ enum Command {
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Initialise the ResNet-18 backbone (paper config) from a torchvision/timm safetensors file.
+        #[arg(long)]
+        backbone_weights: Option<PathBuf>,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -162,6 +165,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bad_files,
             no_dabi,
             seed,
+            backbone_weights,
         } => {
             let act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -213,6 +217,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 checkpoint_every,
                 seed,
                 resume,
+                backbone_weights,
                 ..TrainConfig::default()
             };
             let bar = ProgressBar::new(steps);

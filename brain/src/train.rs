@@ -35,6 +35,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Resume from the checkpoint in the output folder, if there is one. Default false.
     pub resume: bool,
+    /// torchvision/timm ResNet-18 safetensors file to initialise the `ResNet18` backbone of a
+    /// fresh model from. Default none (trained from scratch).
+    pub backbone_weights: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -46,6 +49,7 @@ impl Default for TrainConfig {
             eval_samples: 128,
             seed: 0,
             resume: false,
+            backbone_weights: None,
         }
     }
 }
@@ -203,7 +207,19 @@ pub fn train(
     } else {
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-        (Act::new(&act, vb)?, varmap, 0)
+        let model = Act::new(&act, vb)?;
+        if let Some(path) = &cfg.backbone_weights {
+            if act.backbone != crate::act::Backbone::ResNet18 {
+                return Err(BrainError::Config(format!(
+                    "--backbone-weights {} needs the ResNet-18 backbone (--config paper); this config uses {:?}",
+                    path.display(),
+                    act.backbone
+                )));
+            }
+            let n = crate::act::load_torchvision_resnet18(&varmap, path, "backbone.")?;
+            tracing::info!("initialised {n} backbone tensors from {}", path.display());
+        }
+        (model, varmap, 0)
     };
     let mut opt = AdamW::new(
         crate::act::trainable_vars(&varmap)
