@@ -126,7 +126,7 @@ fn short(h: &str) -> &str {
 fn io(path: &Path) -> impl Fn(std::io::Error) -> BrainError + '_ {
     move |source| BrainError::Io {
         path: path.to_owned(),
-        source,
+        error: source,
     }
 }
 

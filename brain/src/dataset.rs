@@ -312,10 +312,16 @@ pub struct Sample {
 pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, BrainError> {
     let io = |source| BrainError::Io {
         path: path.to_owned(),
-        source,
+        error: source,
     };
     if path.is_file() {
         return Ok(vec![path.to_owned()]);
+    }
+    if !path.exists() {
+        return Err(BrainError::Dataset(format!(
+            "{} does not exist: give --data a folder of .mcap recordings (from `bilat-edge collect`) or .mcap files",
+            path.display()
+        )));
     }
     let mut files: Vec<PathBuf> = std::fs::read_dir(path)
         .map_err(io)?

@@ -13,13 +13,12 @@ pub enum BrainError {
     #[error("tensor: {0}")]
     Candle(#[from] candle_core::Error),
     /// Reading or writing a file failed.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// What the OS said.
-        #[source]
-        source: std::io::Error,
+        /// What the OS said (part of the message, so not repeated as a cause).
+        error: std::io::Error,
     },
     /// A dataset file or folder is unusable; the text names it.
     #[error("dataset: {0}")]

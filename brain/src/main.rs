@@ -171,6 +171,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Preset::Cpu => ActConfig::cpu(),
                 Preset::Paper => ActConfig::paper(),
             };
+            let enc = text::load(&encoder.config())?;
+            let mut cache = EmbeddingCache::new(enc);
+            println!(
+                "encoder: {} ({}), {} dims",
+                cache.identity().name,
+                cache.identity().source,
+                cache.dim()
+            );
             let ds_cfg = DatasetConfig {
                 chunk: act.chunk,
                 dabi: !no_dabi,
@@ -193,14 +201,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ds.len(false),
                 ds.len(true),
                 if ds.config.dabi { " (DABI ×10)" } else { "" }
-            );
-            let enc = text::load(&encoder.config())?;
-            let mut cache = EmbeddingCache::new(enc);
-            println!(
-                "encoder: {} ({}), {} dims",
-                cache.identity().name,
-                cache.identity().source,
-                cache.dim()
             );
             let stop = Arc::new(AtomicBool::new(false));
             {

@@ -34,7 +34,7 @@ pub(crate) struct ModelFiles {
 fn read(path: &Path) -> Result<Vec<u8>, BrainError> {
     std::fs::read(path).map_err(|source| BrainError::Io {
         path: path.to_path_buf(),
-        source,
+        error: source,
     })
 }
 
