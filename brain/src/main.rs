@@ -135,7 +135,21 @@ enum Command {
     },
 }
 
+/// candle asks for the thread count on every parallel operation, and without
+/// `RAYON_NUM_THREADS` that reads cgroup files each time (measured: about a third of the time
+/// of an inference at batch 1). Pin it once, from the real core count, unless the user set it.
+#[allow(unsafe_code)] // the one place: setting an environment variable before any thread exists
+fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, usize::from);
+        // SAFETY: called first thing in `main`, while this process has a single thread, so no
+        // other thread can read the environment concurrently.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+    }
+}
+
 fn main() -> ExitCode {
+    pin_thread_count();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
