@@ -372,10 +372,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 &device,
             )?;
             println!(
-                "predicted grip torque (−τ of the leader gripper, the follower's force reference) on the same observations, by instruction:"
+                "predicted grip torque at the end of the chunk (−τ of the leader gripper, the follower's force reference) on the same grasp-onset observations, by instruction:"
             );
-            for (instr, tau) in sens {
-                println!("  {instr:<32} {tau:7.4} N·m");
+            for (instr, tau, n) in sens {
+                println!("  {instr:<32} {tau:7.4} N·m  ({n} samples)");
             }
             Ok(())
         }

@@ -295,9 +295,12 @@ pub fn train(
 }
 
 /// Mean predicted grip torque [N·m] — minus the leader gripper's τ, which is the force the
-/// follower is driven to under 4ch control — per instruction on the *same* observations: every
-/// sample of the split is run once with each instruction's embedding swapped in. A policy that
-/// listens to language predicts different grip forces; Bi-ACT (no language) cannot.
+/// follower is driven to under 4ch control — per instruction on the *same* observations: the
+/// grasp-onset samples of the split (where the recorded grip torque rises by more than 0.01 N·m
+/// within the chunk: the moment the instruction decides the force; later the force is already
+/// in the observed follower τ) are run once with each instruction's embedding swapped in, and
+/// the torque at the end of the predicted chunk is averaged. A policy that listens to language
+/// predicts different grip forces there; Bi-ACT (no language) cannot.
 pub fn instruction_sensitivity(
     model: &Act,
     ds: &Dataset,
@@ -306,37 +309,44 @@ pub fn instruction_sensitivity(
     val: bool,
     max_samples: usize,
     device: &Device,
-) -> Result<Vec<(String, f32)>, BrainError> {
-    let total = ds.len(val);
-    let n = max_samples.min(total);
-    if n == 0 {
-        return Ok(Vec::new());
-    }
+) -> Result<Vec<(String, f32, usize)>, BrainError> {
     let d = ds.state_dim();
     let dof = ds.spec.dof();
     let grippers = ds.spec.gripper_indices();
+    let grip = |a: &[f32]| -> f32 {
+        let mut v = a.to_vec();
+        norm.denormalize_action(&mut v);
+        grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
+    };
+    let chunk = ds.config.chunk;
+    let onset: Vec<usize> = (0..ds.len(val))
+        .filter(|&i| {
+            let s = ds.sample(val, i);
+            let last = &s.actions[(chunk - 1) * d..chunk * d];
+            s.action_pad[chunk - 1] == 0.0 && grip(last) - grip(&s.actions[..d]) > 0.01
+        })
+        .collect();
+    let n = max_samples.min(onset.len());
+    let picked: Vec<usize> = (0..n).map(|k| onset[k * onset.len() / n.max(1)]).collect();
     let mut out = Vec::new();
     for (k, instr) in ds.instructions.iter().enumerate() {
         let (mut sum, mut count) = (0.0_f64, 0usize);
-        let indices: Vec<usize> = (0..n).map(|i| i * total / n).collect();
-        for chunk in indices.chunks(16) {
-            let mut samples: Vec<Sample> = chunk.iter().map(|&i| ds.sample(val, i)).collect();
+        for idx in picked.chunks(16) {
+            let mut samples: Vec<Sample> = idx.iter().map(|&i| ds.sample(val, i)).collect();
             for s in &mut samples {
                 s.instruction = k;
             }
             let batch = make_batch(ds, &samples, cache, device)?;
-            let pred = model.predict(&batch.state, &batch.images, batch.language.as_ref())?;
-            let pred: Vec<f32> = pred.flatten_all()?.to_vec1()?;
-            for step in pred.chunks(d) {
-                let mut a = step.to_vec();
-                norm.denormalize_action(&mut a);
-                for &g in &grippers {
-                    sum -= f64::from(a[2 * dof + g]);
-                    count += 1;
-                }
+            let pred: Vec<f32> = model
+                .predict(&batch.state, &batch.images, batch.language.as_ref())?
+                .flatten_all()?
+                .to_vec1()?;
+            for p in pred.chunks(chunk * d) {
+                sum += f64::from(grip(&p[(chunk - 1) * d..]));
+                count += 1;
             }
         }
-        out.push((instr.clone(), (sum / count.max(1) as f64) as f32));
+        out.push((instr.clone(), (sum / count.max(1) as f64) as f32, count));
     }
     Ok(out)
 }
