@@ -96,6 +96,9 @@ enum Command {
         /// Initialise the ResNet-18 backbone (paper config) from a torchvision/timm safetensors file.
         #[arg(long)]
         backbone_weights: Option<PathBuf>,
+        /// Override the KL weight β of the config (larger = less information through the CVAE latent).
+        #[arg(long)]
+        beta: Option<f64>,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -180,11 +183,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             no_dabi,
             seed,
             backbone_weights,
+            beta,
         } => {
-            let act = match config {
+            let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
                 Preset::Paper => ActConfig::paper(),
             };
+            if let Some(beta) = beta {
+                act.beta = beta;
+            }
             let enc = text::load(&encoder.config())?;
             let mut cache = EmbeddingCache::new(enc);
             println!(
