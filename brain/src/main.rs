@@ -210,6 +210,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             for (p, why) in &ds.skipped {
                 eprintln!("skipped {}: {why}", p.display());
             }
+            if ds.is_empty(true) {
+                eprintln!(
+                    "warning: no validation data (each instruction needs at least 2 episodes to hold one out); training without validation"
+                );
+            }
             println!(
                 "data: {} episodes ({} instructions: {}), {} training / {} validation samples{}",
                 ds.episodes.len(),
