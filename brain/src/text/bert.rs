@@ -7,7 +7,7 @@ use candle_transformers::models::bert::{BertModel, Config};
 use tokenizers::Tokenizer;
 
 use super::hf::{self, ModelFiles};
-use super::{EncoderIdentity, TextEncoder, apply_template};
+use super::{EncoderIdentity, TextEncoder};
 use crate::BrainError;
 
 /// A loaded BERT sentence encoder.
@@ -47,14 +47,11 @@ impl TextEncoder for BertEncoder {
         self.identity.dim
     }
     fn embed(&mut self, texts: &[&str]) -> Result<Vec<Vec<f32>>, BrainError> {
-        if texts.is_empty() {
+        let Some(batch) =
+            hf::templated_batch(&self.tokenizer, &self.identity, texts, self.pad_id, None)?
+        else {
             return Ok(Vec::new());
-        }
-        let texts: Vec<String> = texts
-            .iter()
-            .map(|t| apply_template(&self.identity.prompt_template, t))
-            .collect();
-        let batch = hf::tokenize(&self.tokenizer, &texts, self.pad_id, None)?;
+        };
         let type_ids = batch.ids.zeros_like()?;
         let hidden = self
             .model

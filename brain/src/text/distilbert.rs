@@ -9,7 +9,7 @@ use candle_transformers::models::distilbert::{Config, DistilBertModel};
 use tokenizers::Tokenizer;
 
 use super::hf::{self, ModelFiles};
-use super::{EncoderIdentity, TextEncoder, apply_template};
+use super::{EncoderIdentity, TextEncoder};
 use crate::BrainError;
 
 /// A loaded DistilBERT encoder.
@@ -51,14 +51,11 @@ impl TextEncoder for DistilbertEncoder {
         self.identity.dim
     }
     fn embed(&mut self, texts: &[&str]) -> Result<Vec<Vec<f32>>, BrainError> {
-        if texts.is_empty() {
+        let Some(batch) =
+            hf::templated_batch(&self.tokenizer, &self.identity, texts, self.pad_id, None)?
+        else {
             return Ok(Vec::new());
-        }
-        let texts: Vec<String> = texts
-            .iter()
-            .map(|t| apply_template(&self.identity.prompt_template, t))
-            .collect();
-        let batch = hf::tokenize(&self.tokenizer, &texts, self.pad_id, None)?;
+        };
         let (b, l) = batch.mask.dims2()?;
         // candle: 1 = masked out.
         let hidden_mask = batch

@@ -150,6 +150,25 @@ pub(crate) struct Batch {
     pub lens: Vec<usize>,
 }
 
+/// Applies the encoder's prompt template to each text and tokenises them into one padded
+/// batch; `None` when there are no texts.
+pub(crate) fn templated_batch(
+    tok: &Tokenizer,
+    identity: &super::EncoderIdentity,
+    texts: &[&str],
+    pad_id: u32,
+    pad_to: Option<usize>,
+) -> Result<Option<Batch>, BrainError> {
+    if texts.is_empty() {
+        return Ok(None);
+    }
+    let texts: Vec<String> = texts
+        .iter()
+        .map(|t| super::apply_template(&identity.prompt_template, t))
+        .collect();
+    tokenize(tok, &texts, pad_id, pad_to).map(Some)
+}
+
 pub(crate) fn tokenize(
     tok: &Tokenizer,
     texts: &[String],

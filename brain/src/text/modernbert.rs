@@ -6,7 +6,7 @@ use candle_transformers::models::modernbert::{Config, ModernBert};
 use tokenizers::Tokenizer;
 
 use super::hf::{self, ModelFiles};
-use super::{EncoderIdentity, TextEncoder, apply_template};
+use super::{EncoderIdentity, TextEncoder};
 use crate::BrainError;
 
 /// A loaded ModernBERT encoder.
@@ -47,14 +47,11 @@ impl TextEncoder for ModernbertEncoder {
         self.identity.dim
     }
     fn embed(&mut self, texts: &[&str]) -> Result<Vec<Vec<f32>>, BrainError> {
-        if texts.is_empty() {
+        let Some(batch) =
+            hf::templated_batch(&self.tokenizer, &self.identity, texts, self.pad_id, None)?
+        else {
             return Ok(Vec::new());
-        }
-        let texts: Vec<String> = texts
-            .iter()
-            .map(|t| apply_template(&self.identity.prompt_template, t))
-            .collect();
-        let batch = hf::tokenize(&self.tokenizer, &texts, self.pad_id, None)?;
+        };
         let hidden = self.model.forward(&batch.ids, &batch.mask)?;
         hf::l2_rows(&hf::mean_pool(&hidden, &batch.mask)?)
     }

@@ -10,7 +10,7 @@ use candle_transformers::models::siglip::{TextConfig, TextModel};
 use tokenizers::Tokenizer;
 
 use super::hf::{self, ModelFiles};
-use super::{EncoderIdentity, TextEncoder, apply_template};
+use super::{EncoderIdentity, TextEncoder};
 use crate::BrainError;
 
 /// A loaded SigLIP text encoder.
@@ -48,14 +48,16 @@ impl TextEncoder for SiglipEncoder {
         self.identity.dim
     }
     fn embed(&mut self, texts: &[&str]) -> Result<Vec<Vec<f32>>, BrainError> {
-        if texts.is_empty() {
+        let Some(batch) = hf::templated_batch(
+            &self.tokenizer,
+            &self.identity,
+            texts,
+            self.pad_id,
+            Some(self.max_len),
+        )?
+        else {
             return Ok(Vec::new());
-        }
-        let texts: Vec<String> = texts
-            .iter()
-            .map(|t| apply_template(&self.identity.prompt_template, t))
-            .collect();
-        let batch = hf::tokenize(&self.tokenizer, &texts, self.pad_id, Some(self.max_len))?;
+        };
         let pooled = self.model.forward(&batch.ids)?;
         hf::l2_rows(&pooled)
     }
