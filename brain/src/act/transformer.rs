@@ -8,6 +8,17 @@ use candle_nn::VarBuilder;
 
 use super::layers::{Attention, FeedForward, LayerNorm, dropout};
 
+/// Post-norm residual connection: `norm(x + dropout(y))`.
+fn add_norm(
+    norm: &LayerNorm,
+    x: &Tensor,
+    y: &Tensor,
+    p: f32,
+    train: bool,
+) -> candle_core::Result<Tensor> {
+    norm.forward(&(x + dropout(y, p, train)?)?)
+}
+
 /// Width, heads, feed-forward width and dropout of one layer.
 #[derive(Debug, Clone, Copy)]
 pub struct LayerDims {
@@ -58,12 +69,9 @@ impl EncoderLayer {
     ) -> candle_core::Result<Tensor> {
         let qk = add_pos(x, pos)?;
         let a = self.attn.forward(&qk, &qk, x, mask, train)?;
-        let x = self
-            .norm1
-            .forward(&(x + dropout(&a, self.dropout, train)?)?)?;
+        let x = add_norm(&self.norm1, x, &a, self.dropout, train)?;
         let f = self.ff.forward(&x, train)?;
-        self.norm2
-            .forward(&(x + dropout(&f, self.dropout, train)?)?)
+        add_norm(&self.norm2, &x, &f, self.dropout, train)
     }
 }
 
@@ -135,18 +143,13 @@ impl DecoderLayer {
     ) -> candle_core::Result<Tensor> {
         let qk = x.broadcast_add(query_pos)?;
         let a = self.self_attn.forward(&qk, &qk, x, None, train)?;
-        let x = self
-            .norm1
-            .forward(&(x + dropout(&a, self.dropout, train)?)?)?;
+        let x = add_norm(&self.norm1, x, &a, self.dropout, train)?;
         let q = x.broadcast_add(query_pos)?;
         let k = memory.broadcast_add(memory_pos)?;
         let a = self.cross_attn.forward(&q, &k, memory, None, train)?;
-        let x = self
-            .norm2
-            .forward(&(x + dropout(&a, self.dropout, train)?)?)?;
+        let x = add_norm(&self.norm2, &x, &a, self.dropout, train)?;
         let f = self.ff.forward(&x, train)?;
-        self.norm3
-            .forward(&(x + dropout(&f, self.dropout, train)?)?)
+        add_norm(&self.norm3, &x, &f, self.dropout, train)
     }
 }
 
