@@ -1,0 +1,2 @@
+//! `bilat-dash`: Rerun dashboards for Bi-LAT.
+fn main() {}
