@@ -614,7 +614,7 @@ mod tests {
 
     use super::*;
     use crate::cdr::{CDR_LE_HEADER, RosMessage, encode};
-    use crate::msg::{EpisodeMeta, Image, JointState};
+    use crate::msg::{ActionChunk, EpisodeMeta, Image, JointState, Observation};
 
     #[test]
     fn parses_fields_arrays_constants_and_comments() {
@@ -771,6 +771,8 @@ mod tests {
                 (JointState::TYPE_NAME, JointState::schema_text()),
                 (Image::TYPE_NAME, Image::schema_text()),
                 (EpisodeMeta::TYPE_NAME, EpisodeMeta::schema_text()),
+                (Observation::TYPE_NAME, Observation::schema_text()),
+                (ActionChunk::TYPE_NAME, ActionChunk::schema_text()),
             ] {
                 let schema = Schema::parse(name, text).unwrap();
                 let mut bytes = CDR_LE_HEADER.to_vec();

@@ -124,8 +124,13 @@ pub enum Stream {
     Instruction,
     /// Episode metadata, `bilat_msgs/msg/EpisodeMeta`.
     EpisodeMeta,
-    /// Action chunks from the brain.
+    /// Action chunks from the brain, `bilat_msgs/msg/ActionChunk`.
     ActionChunk,
+    /// Observations for the brain (follower state + images + instruction),
+    /// `bilat_msgs/msg/Observation`.
+    Observation,
+    /// The edge's autonomous-mode (watchdog) state, `bilat_msgs/msg/EdgeStatus`.
+    Status,
 }
 
 impl Stream {
@@ -136,7 +141,7 @@ impl Stream {
     }
 
     /// The stream's path below the robot: "leader/joint_state", "follower/joint_state",
-    /// `camera/<name>`, "instruction", "episode/meta", "action_chunk".
+    /// `camera/<name>`, "instruction", "episode/meta", "action_chunk", "observation", "status".
     pub fn path(&self) -> String {
         match self {
             Self::LeaderJointState => "leader/joint_state".to_owned(),
@@ -145,6 +150,8 @@ impl Stream {
             Self::Instruction => "instruction".to_owned(),
             Self::EpisodeMeta => "episode/meta".to_owned(),
             Self::ActionChunk => "action_chunk".to_owned(),
+            Self::Observation => "observation".to_owned(),
+            Self::Status => "status".to_owned(),
         }
     }
 
@@ -171,6 +178,8 @@ impl Stream {
             "instruction" => Self::Instruction,
             "episode/meta" => Self::EpisodeMeta,
             "action_chunk" => Self::ActionChunk,
+            "observation" => Self::Observation,
+            "status" => Self::Status,
             _ => {
                 let name = path.strip_prefix("camera/")?;
                 check_name("camera name", name).ok()?;
@@ -245,6 +254,8 @@ mod tests {
             Stream::Instruction,
             Stream::EpisodeMeta,
             Stream::ActionChunk,
+            Stream::Observation,
+            Stream::Status,
         ]
     }
 

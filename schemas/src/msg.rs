@@ -41,6 +41,18 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
         "bilat_msgs/EpisodeMeta",
         include_str!("../msg/bilat_msgs/EpisodeMeta.msg"),
     ),
+    (
+        "bilat_msgs/Observation",
+        include_str!("../msg/bilat_msgs/Observation.msg"),
+    ),
+    (
+        "bilat_msgs/ActionChunk",
+        include_str!("../msg/bilat_msgs/ActionChunk.msg"),
+    ),
+    (
+        "bilat_msgs/EdgeStatus",
+        include_str!("../msg/bilat_msgs/EdgeStatus.msg"),
+    ),
 ];
 
 /// The `.msg` text of a compiled-in type, by `pkg/Type` or `pkg/msg/Type`.
@@ -251,12 +263,89 @@ pub struct EpisodeMeta {
     pub grasp_end_s: f64,
 }
 
+/// `bilat_msgs/msg/Observation`: what an edge sends its brain at the camera rate. See
+/// `schemas/msg/bilat_msgs/Observation.msg`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Observation {
+    /// Edge time of the observation; `frame_id` = robot id.
+    pub header: Header,
+    /// Counter of the edge's observations.
+    pub seq: u64,
+    /// Edge wall clock at put \[ns since the Unix epoch\].
+    pub sent_wall_ns: u64,
+    /// The instruction in force.
+    pub instruction: String,
+    /// Robot model.
+    pub robot_model: String,
+    /// Follower θ, θ̇, τ.
+    pub follower: JointState,
+    /// One image per camera, in robot-spec order.
+    pub images: Vec<Image>,
+}
+
+/// `bilat_msgs/msg/ActionChunk`: the predicted leader trajectory answering one observation.
+/// See `schemas/msg/bilat_msgs/ActionChunk.msg`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct ActionChunk {
+    /// Stamp of the observation answered; `frame_id` = robot id.
+    pub header: Header,
+    /// `seq` of that observation.
+    pub observation_seq: u64,
+    /// `sent_wall_ns` of that observation.
+    pub observation_sent_wall_ns: u64,
+    /// Model identity.
+    pub model_id: String,
+    /// Time between actions \[s\].
+    pub period_s: f64,
+    /// Number of actions.
+    pub steps: u32,
+    /// Joint names in robot-spec order.
+    pub joint_names: Vec<String>,
+    /// Predicted leader θ \[rad\], steps × joints.
+    pub angle: Vec<f64>,
+    /// Predicted leader θ̇ \[rad/s\], steps × joints.
+    pub velocity: Vec<f64>,
+    /// Predicted leader τ \[N·m\], steps × joints.
+    pub torque: Vec<f64>,
+    /// Wait at the brain before the forward pass \[s\].
+    pub queue_s: f64,
+    /// Forward pass duration \[s\].
+    pub model_s: f64,
+    /// Robots in that forward pass.
+    pub batch_size: u32,
+}
+
+/// `bilat_msgs/msg/EdgeStatus`: the autonomous controller's (watchdog's) state. See
+/// `schemas/msg/bilat_msgs/EdgeStatus.msg`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct EdgeStatus {
+    /// Edge time; `frame_id` = robot id.
+    pub header: Header,
+    /// "teleop", "autonomous" or "hold".
+    pub mode: String,
+    /// Why the edge holds (empty otherwise).
+    pub reason: String,
+    /// Chunks accepted so far.
+    pub chunks_accepted: u64,
+    /// Chunks rejected so far.
+    pub chunks_rejected: u64,
+    /// Why the last chunk was rejected.
+    pub last_rejection: String,
+    /// Round trip of the latest accepted chunk \[s\]; NaN before the first.
+    pub last_round_trip_s: f64,
+    /// Time spent in hold so far \[s\].
+    pub hold_s: f64,
+}
+
 ros_message!(Time, "builtin_interfaces/msg/Time");
 ros_message!(Header, "std_msgs/msg/Header");
 ros_message!(JointState, "sensor_msgs/msg/JointState");
 ros_message!(Image, "sensor_msgs/msg/Image");
 ros_message!(StringMsg, "std_msgs/msg/String");
 ros_message!(EpisodeMeta, "bilat_msgs/msg/EpisodeMeta");
+ros_message!(Observation, "bilat_msgs/msg/Observation");
+ros_message!(ActionChunk, "bilat_msgs/msg/ActionChunk");
+ros_message!(EdgeStatus, "bilat_msgs/msg/EdgeStatus");
 
 #[cfg(test)]
 mod tests {
@@ -404,6 +493,71 @@ mod tests {
         matches_its_msg_definition(&StringMsg::from("softly grasp the cup"));
         matches_its_msg_definition(&sample_episode_meta());
         matches_its_msg_definition(&EpisodeMeta::default());
+        let obs = sample_observation();
+        matches_its_msg_definition(&obs);
+        matches_its_msg_definition(&sample_chunk());
+        matches_its_msg_definition(&EdgeStatus {
+            header: Header {
+                stamp: Time { sec: 3, nanosec: 5 },
+                frame_id: "cell-1".into(),
+            },
+            mode: "hold".into(),
+            reason: "no chunk yet".into(),
+            chunks_accepted: 7,
+            chunks_rejected: 2,
+            last_rejection: "NaN in torque".into(),
+            last_round_trip_s: 0.004,
+            hold_s: 0.25,
+        });
+    }
+
+    fn sample_observation() -> Observation {
+        Observation {
+            header: Header {
+                stamp: Time {
+                    sec: 1,
+                    nanosec: 10_000_000,
+                },
+                frame_id: "cell-1".into(),
+            },
+            seq: 101,
+            sent_wall_ns: 1_700_000_000_123_456_789,
+            instruction: "strongly grasp the cup".into(),
+            robot_model: "open_manipulator_x".into(),
+            follower: sample_joint_state(),
+            images: vec![sample_image(), sample_image()],
+        }
+    }
+
+    fn sample_chunk() -> ActionChunk {
+        ActionChunk {
+            header: Header {
+                stamp: Time { sec: 2, nanosec: 0 },
+                frame_id: "cell-1".into(),
+            },
+            observation_seq: 200,
+            observation_sent_wall_ns: 99,
+            model_id: "cup-hashed@0123abcd".into(),
+            period_s: 0.01,
+            steps: 2,
+            joint_names: vec!["joint1".into(), "joint2".into()],
+            angle: vec![0.1, 0.2, 0.3, 0.4],
+            velocity: vec![0.0, -1.0, 1.0, 0.5],
+            torque: vec![0.01, 0.02, -0.03, 0.04],
+            queue_s: 0.001,
+            model_s: 0.008,
+            batch_size: 3,
+        }
+    }
+
+    #[test]
+    fn nested_messages_round_trip() {
+        let obs = sample_observation();
+        let back: Observation = decode(&encode(&obs).unwrap()).unwrap();
+        assert_eq!(back, obs);
+        let c = sample_chunk();
+        let back: ActionChunk = decode(&encode(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
     }
 
     #[test]
