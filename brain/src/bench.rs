@@ -208,3 +208,465 @@ pub fn run(paper: bool, torch: Option<PathBuf>) -> Result<(), BrainError> {
     }
     Ok(())
 }
+
+/// Figures of one `bench-serve` round (N simulated robots against one server).
+#[derive(Debug, Clone, Default)]
+pub struct ServeRound {
+    /// Robots.
+    pub robots: usize,
+    /// Measured seconds.
+    pub seconds: f64,
+    /// Observations sent per robot per second.
+    pub sent_per_robot_s: f64,
+    /// Chunks received per robot per second: mean over robots.
+    pub chunks_per_robot_s: f64,
+    /// The same, the slowest robot.
+    pub min_chunks_per_robot_s: f64,
+    /// Mean robots per forward pass in this round.
+    pub mean_batch: f64,
+    /// Observation → chunk round trip at the robot [ms]: p50, p99.
+    pub round_trip_ms: (f64, f64),
+    /// Wait at the brain before the pass [ms]: p50, p99.
+    pub queue_ms: (f64, f64),
+    /// Forward pass (with embedding and (de)normalisation) [ms]: p50, p99.
+    pub model_ms: (f64, f64),
+    /// Round trip − queue − model [ms] (Zenoh, loopback TCP, CDR both ways, the callback's
+    /// decode and checks, scheduling): p50, p99.
+    pub wire_ms: (f64, f64),
+}
+
+fn p50_p99(mut v: Vec<f64>) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.99))
+}
+
+/// A randomly initialised `cpu`-config checkpoint at the demo's shapes (OpenManipulator-X, its
+/// three 64×64 cameras, the embedded `hashed` encoder), for timing only.
+pub fn demo_checkpoint(dir: &Path) -> Result<(), BrainError> {
+    use crate::checkpoint::{CheckpointMeta, FORMAT_VERSION, save};
+    use crate::dataset::{DatasetConfig, Normalization};
+    use crate::text::{EncoderConfig, EncoderKind, load};
+    let spec = bilat_schemas::robot::RobotSpec::open_manipulator_x();
+    let d = spec.state_dim();
+    let encoder = load(&EncoderConfig::new(EncoderKind::Hashed))?
+        .identity()
+        .clone();
+    let act = ActConfig {
+        cameras: spec.cameras.len(),
+        state_dim: d,
+        action_dim: d,
+        language_dim: encoder.dim,
+        ..ActConfig::cpu()
+    };
+    let meta = CheckpointMeta {
+        format_version: FORMAT_VERSION,
+        act,
+        norm: Normalization {
+            state_mean: vec![0.0; d],
+            state_std: vec![1.0; d],
+            action_mean: vec![0.0; d],
+            action_std: vec![1.0; d],
+        },
+        encoder,
+        cameras: spec.cameras.clone(),
+        spec,
+        instructions: vec![],
+        dataset: DatasetConfig::default(),
+        step: 0,
+        val_l1: None,
+    };
+    let varmap = VarMap::new();
+    Act::new(
+        &meta.act,
+        VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
+    )?;
+    save(dir, &varmap, &meta)
+}
+
+/// One simulated robot's view of a round: when each observation was sent, and per chunk
+/// (round trip, queue, model) [s].
+#[derive(Default)]
+struct RobotLog {
+    sent: Vec<Option<Instant>>,
+    measure_from: u64,
+    samples: Vec<(f64, f64, f64)>,
+}
+
+fn sim_observation(
+    meta: &crate::checkpoint::CheckpointMeta,
+    robot: &bilat_schemas::keys::RobotId,
+    seq: u64,
+    frames: &[Vec<u8>],
+) -> bilat_schemas::msg::Observation {
+    use bilat_schemas::msg::{Header, Image, JointState, Observation, Time};
+    let dof = meta.spec.dof();
+    let t = seq as f64 * 0.01;
+    let wave = |k: usize| -> Vec<f64> {
+        (0..dof)
+            .map(|j| 0.3 * (t * (1.0 + 0.2 * j as f64) + k as f64).sin())
+            .collect()
+    };
+    let (h, w) = (meta.act.image_height, meta.act.image_width);
+    let wall = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    Observation {
+        header: Header {
+            stamp: Time::from_secs_f64(t),
+            frame_id: robot.to_string(),
+        },
+        seq,
+        sent_wall_ns: wall,
+        instruction: if (seq / 300).is_multiple_of(2) {
+            "softly grasp the cup".into()
+        } else {
+            "strongly grasp the cup".into()
+        },
+        robot_model: meta.spec.model.clone(),
+        follower: JointState {
+            header: Header {
+                stamp: Time::from_secs_f64(t),
+                frame_id: "follower".into(),
+            },
+            name: meta.spec.joint_names(),
+            position: wave(0),
+            velocity: wave(1),
+            effort: wave(2),
+        },
+        images: meta
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(c, name)| Image {
+                header: Header {
+                    stamp: Time::from_secs_f64(t),
+                    frame_id: name.clone(),
+                },
+                height: h as u32,
+                width: w as u32,
+                encoding: "rgb8".into(),
+                is_bigendian: 0,
+                step: (3 * w) as u32,
+                data: frames[(seq as usize + c) % frames.len()].clone(),
+            })
+            .collect(),
+    }
+}
+
+/// One round: `n` robots, each its own Zenoh session connected to `endpoint`, publishing
+/// observations at 100 Hz for `seconds` after every robot got its first chunk.
+fn serve_round(
+    meta: &crate::checkpoint::CheckpointMeta,
+    endpoint: &str,
+    server: &crate::serve::Server,
+    round: usize,
+    n: usize,
+    seconds: f64,
+) -> Result<ServeRound, crate::serve::ServeError> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{Arc, Barrier, Mutex};
+    use std::time::Duration;
+
+    use bilat_schemas::cdr;
+    use bilat_schemas::keys::{RobotId, Stream};
+    use bilat_schemas::msg::ActionChunk;
+    use bilat_schemas::net::{NetArgs, open_session};
+    use zenoh::Wait as _;
+
+    use crate::serve::ServeError;
+
+    let setup = |e: String| ServeError::Setup(e);
+    let period = Duration::from_millis(10);
+    let total_ticks = (seconds * 100.0) as u64 + 2000;
+    let bytes = 3 * meta.act.image_height * meta.act.image_width;
+    let frames: Arc<Vec<Vec<u8>>> = Arc::new(
+        (0..8_u64)
+            .map(|f| {
+                let mut x = 0x9E37_79B9_7F4A_7C15_u64 ^ (f + 1);
+                (0..bytes)
+                    .map(|_| {
+                        x ^= x << 13;
+                        x ^= x >> 7;
+                        x ^= x << 17;
+                        (x >> 56) as u8
+                    })
+                    .collect()
+            })
+            .collect(),
+    );
+    let ready = Arc::new(AtomicUsize::new(0));
+    let measuring = Arc::new(AtomicBool::new(false));
+    let start_measure = Arc::new(Barrier::new(n + 1));
+    let mut handles = Vec::new();
+    let logs: Vec<Arc<Mutex<RobotLog>>> = (0..n)
+        .map(|_| {
+            Arc::new(Mutex::new(RobotLog {
+                sent: vec![None; total_ticks as usize],
+                measure_from: u64::MAX,
+                samples: Vec::new(),
+            }))
+        })
+        .collect();
+    let mut sent_counts = Vec::new();
+    for (i, log) in logs.iter().enumerate() {
+        let robot =
+            RobotId::new(&format!("bench-{round}-{i}")).map_err(|e| setup(e.to_string()))?;
+        let session = open_session(&NetArgs {
+            connect: vec![endpoint.to_owned()],
+            listen: vec!["tcp/127.0.0.1:0".to_owned()],
+            ..NetArgs::default()
+        })
+        .map_err(|e| setup(e.to_string()))?;
+        let sink = Arc::clone(log);
+        let got_first = Arc::new(AtomicBool::new(false));
+        let first = Arc::clone(&got_first);
+        let sub = session
+            .declare_subscriber(Stream::ActionChunk.key(&robot))
+            .callback(move |s| {
+                let now = Instant::now();
+                let Ok(c) = cdr::decode::<ActionChunk>(&s.payload().to_bytes()) else {
+                    return;
+                };
+                first.store(true, Ordering::Relaxed);
+                let mut l = sink
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+                if c.observation_seq < l.measure_from {
+                    return;
+                }
+                if let Some(Some(sent)) = l.sent.get(c.observation_seq as usize) {
+                    let rt = now.duration_since(*sent).as_secs_f64();
+                    l.samples.push((rt, c.queue_s, c.model_s));
+                }
+            })
+            .wait()
+            .map_err(|e| setup(format!("subscribe: {e}")))?;
+        let publisher = session
+            .declare_publisher(Stream::Observation.key(&robot))
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .express(true)
+            .wait()
+            .map_err(|e| setup(format!("publisher: {e}")))?;
+        let (meta, frames, log) = (meta.clone(), Arc::clone(&frames), Arc::clone(log));
+        let (ready, measuring, barrier) = (
+            Arc::clone(&ready),
+            Arc::clone(&measuring),
+            Arc::clone(&start_measure),
+        );
+        let sent = Arc::new(AtomicUsize::new(0));
+        sent_counts.push(Arc::clone(&sent));
+        handles.push(std::thread::spawn(move || {
+            let _keep = (&session, &sub);
+            let mut buf = Vec::new();
+            let mut next = Instant::now();
+            let mut seq = 0_u64;
+            let mut counted_ready = false;
+            let mut phase = 0; // 0 warm-up, 1 measuring
+            let mut end = None;
+            while seq < total_ticks {
+                if phase == 0 {
+                    if !counted_ready && got_first.load(Ordering::Relaxed) {
+                        counted_ready = true;
+                        ready.fetch_add(1, Ordering::SeqCst);
+                    }
+                    if measuring.load(Ordering::SeqCst) {
+                        barrier.wait();
+                        phase = 1;
+                        log.lock()
+                            .unwrap_or_else(std::sync::PoisonError::into_inner)
+                            .measure_from = seq;
+                        end = Some(Instant::now() + Duration::from_secs_f64(seconds));
+                        next = Instant::now();
+                    }
+                }
+                if end.is_some_and(|e| Instant::now() >= e) {
+                    break;
+                }
+                let obs = sim_observation(&meta, &robot, seq, &frames);
+                if cdr::encode_into(&obs, &mut buf).is_err() {
+                    break;
+                }
+                let t = Instant::now();
+                log.lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner)
+                    .sent[seq as usize] = Some(t);
+                if publisher.put(buf.as_slice()).wait().is_ok() && phase == 1 {
+                    sent.fetch_add(1, Ordering::Relaxed);
+                }
+                seq += 1;
+                next += period;
+                let now = Instant::now();
+                if next > now {
+                    std::thread::sleep(next - now);
+                } else {
+                    next = now; // fell behind: do not burst
+                }
+            }
+            // Let the last chunks arrive.
+            std::thread::sleep(Duration::from_millis(300));
+        }));
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while ready.load(Ordering::SeqCst) < n {
+        if Instant::now() > deadline {
+            return Err(setup(format!(
+                "only {} of {n} simulated robots got a chunk within 20 s",
+                ready.load(Ordering::SeqCst)
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let before = server.stats();
+    measuring.store(true, Ordering::SeqCst);
+    start_measure.wait();
+    for h in handles {
+        h.join()
+            .map_err(|_| setup("a simulated robot panicked".into()))?;
+    }
+    let after = server.stats();
+    let mut rates = Vec::new();
+    let (mut rt, mut queue, mut model, mut wire) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for log in &logs {
+        let l = log
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        rates.push(l.samples.len() as f64 / seconds);
+        for &(r, q, m) in &l.samples {
+            rt.push(r * 1e3);
+            queue.push(q * 1e3);
+            model.push(m * 1e3);
+            wire.push((r - q - m) * 1e3);
+        }
+    }
+    let sent: usize = sent_counts.iter().map(|c| c.load(Ordering::Relaxed)).sum();
+    let passes = after.passes - before.passes;
+    Ok(ServeRound {
+        robots: n,
+        seconds,
+        sent_per_robot_s: sent as f64 / n as f64 / seconds,
+        chunks_per_robot_s: rates.iter().sum::<f64>() / n as f64,
+        min_chunks_per_robot_s: rates.iter().copied().fold(f64::INFINITY, f64::min),
+        mean_batch: if passes == 0 {
+            0.0
+        } else {
+            (after.batched - before.batched) as f64 / passes as f64
+        },
+        round_trip_ms: p50_p99(rt),
+        queue_ms: p50_p99(queue),
+        model_ms: p50_p99(model),
+        wire_ms: p50_p99(wire),
+    })
+}
+
+/// `bilat-brain bench-serve`: a server on a loopback port of its own and, for each N in
+/// `robots`, N simulated robots (each its own Zenoh session) publishing realistic observations
+/// at 100 Hz; prints the observation → chunk round trip split into queue, model and wire time,
+/// and the chunk rate each robot gets with batching. `model`: a checkpoint, or `None` for a
+/// randomly initialised demo-shaped one (timings only).
+pub fn run_serve(
+    model: Option<PathBuf>,
+    encoder_dir: Option<PathBuf>,
+    robots: &[usize],
+    seconds: f64,
+) -> Result<Vec<ServeRound>, crate::serve::ServeError> {
+    use bilat_schemas::net::{NetArgs, open_session};
+
+    use crate::serve::{DEFAULT_PERIOD_S, Model, ServeError, ServeOptions, Server, encoder_for};
+
+    let tmp = std::env::temp_dir().join(format!("bilat-bench-serve-{}", std::process::id()));
+    let dir = if let Some(d) = model {
+        d
+    } else {
+        demo_checkpoint(&tmp)?;
+        tmp.clone()
+    };
+    let policy = crate::checkpoint::load(&dir, &Device::Cpu)?;
+    let cache = encoder_for(&policy.meta, encoder_dir)?;
+    let meta = policy.meta.clone();
+    let model = Model::new(policy, cache, DEFAULT_PERIOD_S)?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map_err(|e| ServeError::Setup(format!("no free loopback port: {e}")))?
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let session = open_session(&NetArgs {
+        listen: vec![endpoint.clone()],
+        ..NetArgs::default()
+    })
+    .map_err(|e| ServeError::Setup(e.to_string()))?;
+    println!(
+        "bilat-brain bench-serve: model {}{} ({} cameras {}×{}, encoder {}), {} threads, server on {endpoint}, {seconds} s per round",
+        model.id(),
+        if dir == tmp { " (random weights)" } else { "" },
+        meta.act.cameras,
+        meta.act.image_width,
+        meta.act.image_height,
+        model.encoder().name,
+        candle_core::utils::get_num_threads(),
+    );
+    let max = robots.iter().copied().max().unwrap_or(1);
+    let server = Server::start(
+        model,
+        &session,
+        &ServeOptions {
+            brain_id: format!("bench-{}", std::process::id()),
+            max_batch: max.max(1),
+            stats_every: None,
+            ..ServeOptions::default()
+        },
+    )?;
+    let mut out = Vec::new();
+    for (round, &n) in robots.iter().enumerate() {
+        let r = serve_round(&meta, &endpoint, &server, round, n.max(1), seconds)?;
+        println!(
+            "  N={:<2} sent {:5.1} obs/s per robot; chunks {:5.1}/s per robot (slowest {:5.1}), mean batch {:4.2}",
+            r.robots,
+            r.sent_per_robot_s,
+            r.chunks_per_robot_s,
+            r.min_chunks_per_robot_s,
+            r.mean_batch
+        );
+        println!(
+            "       round trip p50 {:6.2} p99 {:6.2} ms = queue {:6.2} / {:6.2} + model {:6.2} / {:6.2} + wire {:5.2} / {:5.2} ms (p50 / p99)",
+            r.round_trip_ms.0,
+            r.round_trip_ms.1,
+            r.queue_ms.0,
+            r.queue_ms.1,
+            r.model_ms.0,
+            r.model_ms.1,
+            r.wire_ms.0,
+            r.wire_ms.1
+        );
+        out.push(r);
+    }
+    let stats = server.stop();
+    let served = out
+        .iter()
+        .filter(|r| r.min_chunks_per_robot_s >= 95.0)
+        .map(|r| r.robots)
+        .max();
+    println!(
+        "  robots served at the 100 Hz chunk rate (every robot ≥ 95 chunks/s): {}; wire share p99 ≤ 1 ms (target): {}",
+        served.map_or("none of the N tried".to_owned(), |n| format!("up to {n}")),
+        if out.iter().all(|r| r.wire_ms.1 <= 1.0) {
+            "met in every round".to_owned()
+        } else {
+            format!(
+                "missed ({})",
+                out.iter()
+                    .map(|r| format!("N={}: {:.2} ms", r.robots, r.wire_ms.1))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }
+    );
+    println!("  server: {stats}");
+    if dir == tmp {
+        std::fs::remove_dir_all(&tmp).ok();
+    }
+    Ok(out)
+}

@@ -12,5 +12,6 @@ pub mod act;
 pub mod bench;
 pub mod checkpoint;
 pub mod dataset;
+pub mod serve;
 pub mod text;
 pub mod train;

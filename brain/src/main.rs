@@ -11,6 +11,7 @@ use bilat_brain::checkpoint;
 use bilat_brain::dataset::{BadFiles, Dataset, DatasetConfig};
 use bilat_brain::text::{self, EmbeddingCache, EncoderConfig, EncoderKind};
 use bilat_brain::train::{self, Event, TrainConfig};
+use bilat_schemas::net::{DEFAULT_ENDPOINT, NetArgs, open_session};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -120,6 +121,49 @@ enum Command {
         /// brain/bench/setup_torch.sh).
         #[arg(long)]
         torch: Option<PathBuf>,
+    },
+    /// Serve a policy over Zenoh: observations in from `bilat/<robot>/observation`, one batched
+    /// forward pass over the robots waiting, action chunks out on `bilat/<robot>/action_chunk`.
+    Serve {
+        /// Checkpoint folder.
+        #[arg(long)]
+        model: PathBuf,
+        /// Robots served: ids or globs (`cell-*`), comma-separated; `*` = all.
+        #[arg(long, default_value = "*")]
+        robots: String,
+        /// Id of this brain (liveliness token bilat/@brain/<id>); default brain-<pid>.
+        #[arg(long)]
+        brain_id: Option<String>,
+        /// Most robots in one forward pass.
+        #[arg(long, default_value_t = 16)]
+        max_batch: usize,
+        /// Time between the actions of a chunk [s] (1 / the camera rate the policy was trained at).
+        #[arg(long, default_value_t = bilat_brain::serve::DEFAULT_PERIOD_S)]
+        period_s: f64,
+        /// Hugging Face model folder of the checkpoint's encoder, if it is not in the cache.
+        #[arg(long)]
+        encoder_dir: Option<PathBuf>,
+        /// Print a stats line this often [s] (0 = never).
+        #[arg(long, default_value_t = 10.0)]
+        stats_every: f64,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// Round trip and throughput of `serve` on loopback: N simulated robots (each its own Zenoh
+    /// session) publishing observations at 100 Hz against one in-process server.
+    BenchServe {
+        /// Checkpoint folder (default: a randomly initialised cpu-config model at the demo's shapes).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Robot counts, one round each.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+        robots: Vec<usize>,
+        /// Measured seconds per round.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Hugging Face model folder of the checkpoint's encoder, if it is not in the cache.
+        #[arg(long)]
+        encoder_dir: Option<PathBuf>,
     },
     /// Validation L1 (z = 0) of a checkpoint on recordings it has not seen.
     EvalOffline {
@@ -293,6 +337,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench { paper, torch } => Ok(bilat_brain::bench::run(paper, torch)?),
+        Command::Serve {
+            model,
+            robots,
+            brain_id,
+            max_batch,
+            period_s,
+            encoder_dir,
+            stats_every,
+            net,
+        } => serve(
+            &model,
+            robots,
+            brain_id,
+            max_batch,
+            period_s,
+            encoder_dir,
+            stats_every,
+            &net,
+        ),
+        Command::BenchServe {
+            model,
+            robots,
+            seconds,
+            encoder_dir,
+        } => {
+            bilat_brain::bench::run_serve(model, encoder_dir, &robots, seconds)?;
+            Ok(())
+        }
         Command::Encoders => {
             for a in text::available() {
                 println!(
@@ -392,4 +464,81 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `bilat-brain serve`: runs until Ctrl-C, printing stats every `stats_every` seconds.
+#[allow(clippy::too_many_arguments)]
+fn serve(
+    model: &std::path::Path,
+    robots: String,
+    brain_id: Option<String>,
+    max_batch: usize,
+    period_s: f64,
+    encoder_dir: Option<PathBuf>,
+    stats_every: f64,
+    net: &NetArgs,
+) -> anyhow::Result<()> {
+    use bilat_brain::serve::{Model, ServeOptions, Server, encoder_for};
+    let policy = checkpoint::load(model, &candle_core::Device::Cpu)?;
+    let cache = encoder_for(&policy.meta, encoder_dir)?;
+    let model = Model::new(policy, cache, period_s)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
+            .context("cannot install the Ctrl-C handler")?;
+    }
+    let session = open_session(net)?;
+    let opts = ServeOptions {
+        robots,
+        brain_id: brain_id.unwrap_or_else(|| format!("brain-{}", std::process::id())),
+        max_batch,
+        stats_every: None,
+    };
+    let line = format!(
+        "serving {} (encoder {}, {} dims; robot {}, cameras {}) to robots {} as {}, batches of up to {max_batch}, on Zenoh {}",
+        model.id(),
+        model.encoder().name,
+        model.encoder().dim,
+        model.meta().spec.model,
+        model.meta().cameras.join(", "),
+        opts.robots,
+        bilat_schemas::keys::brain_liveliness(&opts.brain_id),
+        if net.is_default() {
+            format!("{DEFAULT_ENDPOINT} (meeting point)")
+        } else {
+            let mut parts = Vec::new();
+            if let Some(c) = &net.zenoh_config {
+                parts.push(format!("config {}", c.display()));
+            }
+            if !net.connect.is_empty() {
+                parts.push(format!("connect {}", net.connect.join(" ")));
+            }
+            if !net.listen.is_empty() {
+                parts.push(format!("listen {}", net.listen.join(" ")));
+            }
+            parts.join(", ")
+        }
+    );
+    let server = Server::start(model, &session, &opts)?;
+    println!("{line}");
+    let every = (stats_every > 0.0).then(|| std::time::Duration::from_secs_f64(stats_every));
+    let mut next = every.map(|d| std::time::Instant::now() + d);
+    let mut last = server.stats();
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        if let (Some(t), Some(d)) = (next, every)
+            && std::time::Instant::now() >= t
+        {
+            let s = server.stats();
+            if s != last {
+                println!("{s}");
+                last = s;
+            }
+            next = Some(t + d);
+        }
+    }
+    let s = server.stop();
+    println!("stopped: {s}");
+    Ok(())
 }
