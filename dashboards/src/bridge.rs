@@ -11,6 +11,7 @@
 //! their minimum and their maximum, at their own times — so peaks survive decimation exactly.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fmt::Write as _;
 
 use bilat_schemas::cdr::decode;
 use bilat_schemas::keys::{RobotId, Stream};
@@ -102,6 +103,9 @@ pub struct Counters {
     pub samples_logged: u64,
 }
 
+/// One sample of a series: (time \[s\], wall time \[ns\], value).
+type Sample = (f64, i64, f64);
+
 /// One 1 kHz series being buffered.
 struct Column {
     entity: String,
@@ -110,7 +114,7 @@ struct Column {
     walls: Vec<i64>,
     values: Vec<f64>,
     /// Min/max decimation: (t, wall, value) of the minimum and maximum, samples so far.
-    bucket: Option<((f64, i64, f64), (f64, i64, f64), usize)>,
+    bucket: Option<(Sample, Sample, usize)>,
     bucket_episode: i64,
 }
 
@@ -448,6 +452,7 @@ impl Bridge {
         (st.joint_names.len() - 1, true)
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn push_joint(
         &mut self,
         r: &str,
@@ -597,7 +602,7 @@ impl Bridge {
 
     fn instruction(&mut self, r: &str, text: &str, wall: i64) -> Result<(), DashError> {
         let (t, ep) = self.now(r);
-        self.robot(r).instruction = text.to_owned();
+        text.clone_into(&mut self.robot(r).instruction);
         self.set_time(t, ep, wall);
         self.rec
             .log(layout::instruction(r), &rerun::TextLog::new(text))
@@ -813,10 +818,10 @@ impl Bridge {
         if changed {
             let mut text = format!("watchdog: {}", s.mode);
             if !s.reason.is_empty() {
-                text.push_str(&format!(" ({})", s.reason));
+                let _ = write!(text, " ({})", s.reason);
             }
             if !s.last_rejection.is_empty() {
-                text.push_str(&format!("; last rejected chunk: {}", s.last_rejection));
+                let _ = write!(text, "; last rejected chunk: {}", s.last_rejection);
             }
             self.event(r, &text, s.mode == "hold")?;
         }
@@ -832,7 +837,7 @@ impl Bridge {
             return;
         }
         let (t, ep) = self.now(r);
-        let before = std::mem::replace(&mut self.robot(r).online, Some(alive));
+        let before = self.robot(r).online.replace(alive);
         if before == Some(alive) {
             return;
         }

@@ -135,19 +135,19 @@ pub fn run(cfg: &LiveConfig) -> Result<(Counters, Vec<String>), DashError> {
     let (tx, rx) = sync_channel::<Incoming>(cfg.queue.max(16));
     let dropped = Arc::new(AtomicU64::new(0));
     let zerr = |e: zenoh::Error| DashError::Zenoh(e.to_string());
-    let _data = session
+    let data_sub = session
         .declare_subscriber(keys::ALL)
         .callback(forward(tx.clone(), dropped.clone(), Incoming::Data))
         .wait()
         .map_err(zerr)?;
-    let _edges = session
+    let edge_sub = session
         .liveliness()
         .declare_subscriber(keys::ANY_EDGE_LIVELINESS)
         .history(true)
         .callback(forward(tx.clone(), dropped.clone(), Incoming::Edge))
         .wait()
         .map_err(zerr)?;
-    let _brains = session
+    let brain_sub = session
         .liveliness()
         .declare_subscriber(keys::ANY_BRAIN_LIVELINESS)
         .history(true)
@@ -160,7 +160,7 @@ pub fn run(cfg: &LiveConfig) -> Result<(Counters, Vec<String>), DashError> {
     );
 
     let counters = pump(&mut bridge, &rx, &dropped, cfg);
-    drop((_data, _edges, _brains));
+    drop((data_sub, edge_sub, brain_sub));
     session.close().wait().ok();
     Ok((counters?, bridge.robots().map(str::to_owned).collect()))
 }

@@ -18,13 +18,13 @@ use crate::bridge::{Bridge, Counters};
 
 /// Stops a pre-pass early.
 enum PrePass {
-    Found(EpisodeMeta),
-    Failed(DashError),
+    Found(Box<EpisodeMeta>),
+    Failed(Box<DashError>),
 }
 
 impl From<SchemaError> for PrePass {
     fn from(e: SchemaError) -> Self {
-        Self::Failed(e.into())
+        Self::Failed(Box::new(e.into()))
     }
 }
 
@@ -39,13 +39,13 @@ pub fn robot_of(path: &Path) -> Result<RobotId, DashError> {
     let topic = Stream::EpisodeMeta.topic();
     let r = read_messages::<PrePass>(path, |m| {
         if m.topic == topic {
-            return Err(PrePass::Found(decode(m.data)?));
+            return Err(PrePass::Found(Box::new(decode(m.data)?)));
         }
         Ok(())
     });
     match r {
         Err(PrePass::Found(meta)) => Ok(RobotId::new(&meta.robot_id)?),
-        Err(PrePass::Failed(e)) => Err(e),
+        Err(PrePass::Failed(e)) => Err(*e),
         Ok(_) => Err(DashError::NoEpisodeMeta(path.to_owned())),
     }
 }

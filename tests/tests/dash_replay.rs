@@ -157,12 +157,13 @@ fn bad_input_gives_clear_errors() {
         ),
         (
             vec![
-                "replay",
-                not_mcap.to_str().expect("utf8"),
+                "live",
+                "--duration",
+                "1",
                 "--save",
                 "/nonexistent/dir/x.rrd",
             ],
-            "nonexistent",
+            "/nonexistent/dir/x.rrd",
         ),
         (
             vec!["summary", not_mcap.to_str().expect("utf8")],

@@ -4,18 +4,25 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::OnceLock;
 
 use bilat_dashboards::rrd::RrdSummary;
 use bilat_schemas::episode::read_messages;
 
 use crate::common::{self, text};
 
+/// `bilat-dash`, built once per test binary.
 pub fn dash() -> PathBuf {
-    common::bin("bilat-dashboards", "bilat-dash")
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| common::bin("bilat-dashboards", "bilat-dash"))
+        .clone()
 }
 
+/// `bilat-edge`, built once per test binary.
 pub fn edge() -> PathBuf {
-    common::bin("bilat-edge", "bilat-edge")
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| common::bin("bilat-edge", "bilat-edge"))
+        .clone()
 }
 
 pub fn run_dash(args: &[&str]) -> Output {
