@@ -191,7 +191,8 @@ class Act(nn.Module):
         img = feat.view(b, cams, d, -1).transpose(2, 3).reshape(b, -1, d)
         tokens = [self.latent_proj(z)[:, None], self.state_proj(state)[:, None]]
         if self.language_proj is not None:
-            tokens.append(self.language_proj(language)[:, None])
+            l = language * language.shape[-1] ** 0.5 / language.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+            tokens.append(self.language_proj(l)[:, None])
         x = torch.cat(tokens + [img], 1)
         img_pos = (self.img_pos[None] + self.camera_embed).reshape(-1, d)
         pos = torch.cat([self.pos_1d, img_pos], 0)[None]

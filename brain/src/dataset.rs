@@ -510,6 +510,37 @@ impl Dataset {
         self.sample_at(seq, i.min(seq.len - 1))
     }
 
+    /// Indices (into [`Dataset::sample`] of a split) of the *grip transitions*: samples whose
+    /// action chunk changes the leader's gripper torque by more than `threshold_nm` [N·m]
+    /// between its first and last step (any gripper of the spec). These are the moments a
+    /// grip starts or ends — where, in a force task, the instruction decides what happens next
+    /// while the observed follower state does not yet show it. A few per cent of the data.
+    pub fn grip_transitions(&self, val: bool, threshold_nm: f32) -> Vec<usize> {
+        let d = self.state_dim();
+        let dof = self.spec.dof();
+        let grippers = self.spec.gripper_indices();
+        let chunk = self.config.chunk;
+        let mut out = Vec::new();
+        let mut base = 0;
+        for seq in self.split(val) {
+            let e = &self.episodes[seq.episode];
+            let r = e.ticks_per_frame;
+            let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
+            for t in 0..seq.len {
+                let last = (t + chunk - 1).min(seq.len - 1);
+                let (a, b) = (tick(t) * d, tick(last) * d);
+                if grippers.iter().any(|&g| {
+                    let j = 2 * dof + g;
+                    (e.leader[b + j] - e.leader[a + j]).abs() > threshold_nm
+                }) {
+                    out.push(base + t);
+                }
+            }
+            base += seq.len;
+        }
+        out
+    }
+
     /// The sample at step `t` of a sequence.
     pub fn sample_at(&self, seq: &Sequence, t: usize) -> Sample {
         let e = &self.episodes[seq.episode];

@@ -100,6 +100,10 @@ enum Command {
         /// Override the KL weight β of the config (larger = less information through the CVAE latent).
         #[arg(long)]
         beta: Option<f64>,
+        /// Share of each batch drawn from grip transitions (where the grip force starts or
+        /// ends: the moments the instruction decides); the rest is drawn uniformly. 0 = uniform.
+        #[arg(long, default_value_t = 0.0)]
+        transition_fraction: f64,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -228,6 +232,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             backbone_weights,
             beta,
+            transition_fraction,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -288,6 +293,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 resume,
                 backbone_weights,
+                transition_fraction,
                 ..TrainConfig::default()
             };
             let bar = ProgressBar::new(steps);

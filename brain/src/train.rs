@@ -38,6 +38,12 @@ pub struct TrainConfig {
     /// torchvision/timm ResNet-18 safetensors file to initialise the `ResNet18` backbone of a
     /// fresh model from. Default none (trained from scratch).
     pub backbone_weights: Option<std::path::PathBuf>,
+    /// Share of each batch drawn from the grip transitions
+    /// ([`Dataset::grip_transitions`]: the chunk changes the gripper torque by more than
+    /// 0.01 N·m) instead of uniformly; 0 = uniform. Default 0: measured on 3 + 3
+    /// demonstrations, 0.25 did not make an 800-step run listen to the language more and raised
+    /// the validation loss; the knob stays for experiments.
+    pub transition_fraction: f64,
 }
 
 impl Default for TrainConfig {
@@ -50,6 +56,7 @@ impl Default for TrainConfig {
             seed: 0,
             resume: false,
             backbone_weights: None,
+            transition_fraction: 0.0,
         }
     }
 }
@@ -94,6 +101,9 @@ pub struct TrainReport {
     /// Stopped early by the stop flag.
     pub interrupted: bool,
 }
+
+/// Gripper-torque change within a chunk that marks a grip transition [N·m].
+pub const TRANSITION_THRESHOLD_NM: f32 = 0.01;
 
 /// Builds a batch of samples as tensors.
 pub fn make_batch(
@@ -172,6 +182,12 @@ pub fn train(
     stop: &Arc<AtomicBool>,
     on_event: &mut dyn FnMut(Event),
 ) -> Result<TrainReport, BrainError> {
+    if !(0.0..=1.0).contains(&cfg.transition_fraction) {
+        return Err(BrainError::Config(format!(
+            "transition fraction {} must be between 0 and 1",
+            cfg.transition_fraction
+        )));
+    }
     let device = Device::Cpu;
     let mut act = act.clone();
     act.cameras = ds.cameras();
@@ -239,6 +255,18 @@ pub fn train(
     let mut order: Vec<usize> = (0..n_train).collect();
     order.shuffle(&mut rng);
     let mut cursor = 0;
+    let mut transitions = if cfg.transition_fraction > 0.0 {
+        ds.grip_transitions(false, TRANSITION_THRESHOLD_NM)
+    } else {
+        Vec::new()
+    };
+    transitions.shuffle(&mut rng);
+    let n_transition = if transitions.is_empty() {
+        0
+    } else {
+        (cfg.transition_fraction.clamp(0.0, 1.0) * act.batch as f64).round() as usize
+    };
+    let mut t_cursor = 0;
     let t0 = Instant::now();
     let mut step = start;
     let mut interrupted = false;
@@ -248,7 +276,15 @@ pub fn train(
             break;
         }
         let mut samples = Vec::with_capacity(act.batch);
-        for _ in 0..act.batch {
+        for _ in 0..n_transition {
+            if t_cursor == transitions.len() {
+                transitions.shuffle(&mut rng);
+                t_cursor = 0;
+            }
+            samples.push(ds.sample(false, transitions[t_cursor]));
+            t_cursor += 1;
+        }
+        for _ in n_transition..act.batch {
             if cursor == order.len() {
                 order.shuffle(&mut rng);
                 cursor = 0;
@@ -319,7 +355,10 @@ pub fn instruction_sensitivity(
         grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
     };
     let chunk = ds.config.chunk;
-    let onset: Vec<usize> = (0..ds.len(val))
+    // Onsets: transitions where the grip tightens (not releases).
+    let onset: Vec<usize> = ds
+        .grip_transitions(val, TRANSITION_THRESHOLD_NM)
+        .into_iter()
         .filter(|&i| {
             let s = ds.sample(val, i);
             let last = &s.actions[(chunk - 1) * d..chunk * d];

@@ -87,12 +87,23 @@ impl CollectConfig {
         }
     }
 
-    /// Checks everything that can be checked before any simulation runs.
+    /// Checks everything that can be checked before any simulation runs, including that the
+    /// simulated operator understands the instruction.
     pub fn validate(&self) -> Result<GripIntent, EdgeError> {
         let intent =
             GripIntent::from_instruction(&self.instruction).map_err(EdgeError::Instruction)?;
+        self.validate_cell()?;
+        Ok(intent)
+    }
+
+    /// Checks the cell settings (not the instruction: in autonomous mode the edge does not
+    /// interpret it).
+    pub fn validate_cell(&self) -> Result<(), EdgeError> {
         if self.episodes == 0 {
             return Err(EdgeError::Config("--episodes must be at least 1".into()));
+        }
+        if self.instruction.trim().is_empty() {
+            return Err(EdgeError::Config("the instruction is empty".into()));
         }
         if !(8..=1920).contains(&self.camera_width) || !(8..=1080).contains(&self.camera_height) {
             return Err(EdgeError::Config(format!(
@@ -115,14 +126,19 @@ impl CollectConfig {
             )));
         }
         self.controller.validate(ARM_DOF)?;
-        Ok(intent)
+        Ok(())
     }
 
     /// File of episode `i`.
     pub fn episode_path(&self, i: usize) -> PathBuf {
+        self.named_path("", i)
+    }
+
+    /// File of episode `i` with a prefix, e.g. "run-" for autonomous trials.
+    pub fn named_path(&self, prefix: &str, i: usize) -> PathBuf {
         let seed = self.seed + i as u64;
         self.out.join(format!(
-            "{}-{}-seed{seed}.mcap",
+            "{prefix}{}-{}-seed{seed}.mcap",
             self.task.name(),
             slug(&self.instruction)
         ))

@@ -347,9 +347,117 @@ impl BilateralController {
     }
 }
 
+/// A leader reference for one tick: θ [rad], θ̇ [rad/s], τ [N·m] per joint, e.g. the policy's
+/// predicted leader in autonomous mode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reference {
+    /// Number of joints in use.
+    pub n: usize,
+    /// θ [rad].
+    pub angle: [f64; MAX_JOINTS],
+    /// θ̇ [rad/s].
+    pub velocity: [f64; MAX_JOINTS],
+    /// τ [N·m], with the sign of a recorded leader τ̂.
+    pub torque: [f64; MAX_JOINTS],
+}
+
+impl Reference {
+    /// All zeros for `n` joints.
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            n,
+            angle: [0.0; MAX_JOINTS],
+            velocity: [0.0; MAX_JOINTS],
+            torque: [0.0; MAX_JOINTS],
+        }
+    }
+
+    /// Hold `angle` still with no force reference.
+    pub fn hold(angle: &[f64]) -> Self {
+        let mut r = Self::zeros(angle.len());
+        r.angle[..angle.len()].copy_from_slice(angle);
+        r
+    }
+}
+
+impl BilateralController {
+    /// Autonomous mode (DESIGN §5): the follower half of the 4ch law with the leader terms
+    /// replaced by `reference`: τ_f = (J/2)·[Kp(θ_r − θ_f) + Kd(θ̇_r − θ̇_f)] −
+    /// (Kf/2)·(τ_r + τ̂_f) + τ̂_dis, each joint clamped to ±`limit_nm[i]`. The clamped value is
+    /// what the observers see as commanded. Allocation-free.
+    pub fn follow(
+        &mut self,
+        reference: &Reference,
+        follower_angle: &[f64],
+        gravity_f: &[f64],
+        limit_nm: &[f64],
+    ) -> [f64; MAX_JOINTS] {
+        let f = *self.follower.observe(follower_angle, gravity_f);
+        let mut out = [0.0; MAX_JOINTS];
+        let (kp, kd, kf) = (
+            self.cfg.position_gain_1_s2,
+            self.cfg.velocity_gain_1_s,
+            self.cfg.force_gain,
+        );
+        for i in 0..self.n {
+            let half_j = 0.5 * self.inertia[i];
+            let pos = kp * (reference.angle[i] - f.angle[i])
+                + kd * (reference.velocity[i] - f.velocity[i]);
+            let force = 0.5 * kf * (reference.torque[i] + f.torque[i]);
+            let lim = limit_nm[i].abs();
+            out[i] = (half_j * pos - force + f.disturbance[i]).clamp(-lim, lim);
+        }
+        self.follower.commanded(&out);
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// With the reference equal to what a leader would have been, `follow` commands exactly the
+    /// follower torque of the full 4ch `tick`.
+    #[test]
+    fn follow_matches_the_follower_half_of_tick() {
+        let cfg = BilateralConfig::default();
+        let inertia = [0.01, 0.02];
+        let mut full = BilateralController::new(&cfg, &inertia, 0.0).expect("controller");
+        let mut half = BilateralController::new(&cfg, &inertia, 0.0).expect("controller");
+        let mut leader_obs = ArmObserver::new(&cfg, &inertia, 0.0);
+        let limits = [100.0, 100.0];
+        for k in 0..50 {
+            let t = f64::from(k) * 1e-3;
+            let ql = [0.3 * t, -0.1 + t];
+            let qf = [0.29 * t, -0.1 + 0.9 * t];
+            let g = [0.01, -0.02];
+            let cmd = full.tick(&ql, &qf, &g, &g);
+            // The leader the full controller saw, as a reference.
+            let l = *leader_obs.observe(&ql, &g);
+            leader_obs.commanded(&cmd.leader);
+            let r = Reference {
+                n: 2,
+                angle: l.angle,
+                velocity: l.velocity,
+                torque: l.torque,
+            };
+            let f = half.follow(&r, &qf, &g, &limits);
+            for (i, (a, b)) in f.iter().zip(&cmd.follower).take(2).enumerate() {
+                assert!((a - b).abs() < 1e-12, "{k} {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn follow_clamps_to_the_limits() {
+        let cfg = BilateralConfig::default();
+        let mut c = BilateralController::new(&cfg, &[0.01], 0.0).expect("controller");
+        let r = Reference::hold(&[3.0]);
+        for _ in 0..10 {
+            let out = c.follow(&r, &[0.0], &[0.0], &[0.25]);
+            assert!(out[0].abs() <= 0.25 + 1e-15);
+        }
+    }
 
     /// A joint squeezing a rigid object (the grasp): the motor commands 0.2 N·m, the object
     /// pushes back with the same, the joint does not move. The RFOB converges to 0.2 N·m with

@@ -5,8 +5,10 @@
 pub mod error;
 pub use error::EdgeError;
 
+pub mod autonomous;
 pub mod bench;
 pub mod collect;
 pub mod controller;
 pub mod inspect;
 pub mod recorder;
+pub mod run;

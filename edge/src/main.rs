@@ -4,9 +4,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context as _;
+use bilat_edge::autonomous::Blend;
 use bilat_edge::collect::{CollectConfig, Task, prepare_out, run_episode};
 use bilat_edge::controller::BilateralConfig;
 use bilat_edge::inspect::inspect;
+use bilat_edge::run::{BrainWatch, RunConfig, run_trial};
 use bilat_schemas::keys::{RobotId, edge_liveliness};
 use bilat_schemas::net::{NetArgs, open_session};
 use clap::{Parser, Subcommand};
@@ -22,17 +24,82 @@ struct Cli {
     command: Command,
 }
 
+/// Settings of the simulated cell shared by `collect` and `run`.
+#[derive(clap::Args, Debug)]
+struct CellArgs {
+    /// Task to run.
+    #[arg(long, value_enum, default_value = "cup-stacking")]
+    task: Task,
+    /// The instruction, e.g. "softly grasp the cup" or "strongly grasp the cup".
+    #[arg(long)]
+    instruction: String,
+    /// Robot id used in Zenoh key expressions (bilat/<robot-id>/...).
+    #[arg(long, default_value = "cell-1")]
+    robot_id: String,
+    /// Camera frame width [px].
+    #[arg(long, default_value_t = 64)]
+    camera_width: usize,
+    /// Camera frame height [px].
+    #[arg(long, default_value_t = 64)]
+    camera_height: usize,
+    /// Bilateral controller config (TOML; see edge/bilateral.toml for every field and its unit).
+    #[arg(long)]
+    controller_config: Option<PathBuf>,
+    /// Overwrite existing files.
+    #[arg(long)]
+    force: bool,
+}
+
+impl CellArgs {
+    fn config(&self, out: PathBuf, seed: u64, episodes: usize) -> anyhow::Result<CollectConfig> {
+        let robot_id = RobotId::new(&self.robot_id)?;
+        let mut cfg = CollectConfig::new(self.task, &self.instruction, out, robot_id);
+        cfg.episodes = episodes;
+        cfg.seed = seed;
+        cfg.camera_width = self.camera_width;
+        cfg.camera_height = self.camera_height;
+        cfg.force = self.force;
+        if let Some(path) = &self.controller_config {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("cannot read {}", path.display()))?;
+            cfg.controller = toml::from_str::<BilateralConfig>(&text).with_context(|| {
+                format!(
+                    "{} is not a valid bilateral controller config",
+                    path.display()
+                )
+            })?;
+        }
+        Ok(cfg)
+    }
+}
+
+/// Chunk blending on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum BlendArg {
+    /// Temporal ensembling over every chunk covering now.
+    Ensemble,
+    /// Only the newest chunk covering now.
+    Newest,
+}
+
+fn edge_token(
+    session: &zenoh::Session,
+    robot_id: &RobotId,
+) -> anyhow::Result<zenoh::liveliness::LivelinessToken> {
+    session
+        .liveliness()
+        .declare_token(edge_liveliness(robot_id))
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot declare the edge liveliness token: {e}"))
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Collect teleoperated demonstrations: a simulated operator drives the leader arm, the
     /// follower copies it under 4ch bilateral control; one MCAP per episode.
     Collect {
-        /// Task to run.
-        #[arg(long, value_enum, default_value = "cup-stacking")]
-        task: Task,
-        /// Instruction for the operator, e.g. "softly grasp the cup" or "strongly grasp the cup".
-        #[arg(long)]
-        instruction: String,
+        #[command(flatten)]
+        cell: CellArgs,
         /// Number of episodes.
         #[arg(long, default_value_t = 1)]
         episodes: usize,
@@ -42,24 +109,44 @@ enum Command {
         /// Output folder (created if missing).
         #[arg(long, default_value = "data/cup")]
         out: PathBuf,
-        /// Robot id used in Zenoh key expressions (bilat/<robot-id>/...).
-        #[arg(long, default_value = "cell-1")]
-        robot_id: String,
-        /// Camera frame width [px].
-        #[arg(long, default_value_t = 64)]
-        camera_width: usize,
-        /// Camera frame height [px].
-        #[arg(long, default_value_t = 64)]
-        camera_height: usize,
-        /// Bilateral controller config (TOML; see edge/bilateral.toml for every field and its unit).
-        #[arg(long)]
-        controller_config: Option<PathBuf>,
-        /// Overwrite existing episode files.
-        #[arg(long)]
-        force: bool,
         /// Don't publish on Zenoh (recording only).
         #[arg(long)]
         no_zenoh: bool,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// Run autonomous trials: the follower executes the action chunks a `bilat-brain serve`
+    /// sends (over Zenoh) under the 4ch law, in real time; holds safely when no valid chunk
+    /// covers the present; one MCAP per trial (named run-*.mcap) with the chunks and the
+    /// controller state. The instruction is forwarded to the brain, never interpreted here.
+    Run {
+        #[command(flatten)]
+        cell: CellArgs,
+        /// Number of trials.
+        #[arg(long, default_value_t = 1)]
+        trials: usize,
+        /// Seed of the first trial (trial i uses seed + i); choose seeds the demonstrations did
+        /// not use.
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        /// Output folder (created if missing).
+        #[arg(long, default_value = "runs/cup")]
+        out: PathBuf,
+        /// How overlapping chunks are blended: temporal ensembling or newest-chunk-wins.
+        #[arg(long, value_enum, default_value = "ensemble")]
+        blend: BlendArg,
+        /// Temporal-ensembling decay m: weight exp(−m·i), i = 0 the oldest chunk.
+        #[arg(long, default_value_t = 0.01)]
+        ensemble_m: f64,
+        /// How long to wait for a brain before each trial [s].
+        #[arg(long, default_value_t = 60.0)]
+        wait_brain_s: f64,
+        /// Longest trial [s].
+        #[arg(long, default_value_t = 20.0)]
+        max_duration_s: f64,
+        /// Print each trial's outcome as one JSON line too.
+        #[arg(long)]
+        json: bool,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -101,36 +188,15 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Collect {
-            task,
-            instruction,
+            cell,
             episodes,
             seed,
             out,
-            robot_id,
-            camera_width,
-            camera_height,
-            controller_config,
-            force,
             no_zenoh,
             net,
         } => {
-            let robot_id = RobotId::new(&robot_id)?;
-            let mut cfg = CollectConfig::new(task, &instruction, out, robot_id.clone());
-            cfg.episodes = episodes;
-            cfg.seed = seed;
-            cfg.camera_width = camera_width;
-            cfg.camera_height = camera_height;
-            cfg.force = force;
-            if let Some(path) = controller_config {
-                let text = std::fs::read_to_string(&path)
-                    .with_context(|| format!("cannot read {}", path.display()))?;
-                cfg.controller = toml::from_str::<BilateralConfig>(&text).with_context(|| {
-                    format!(
-                        "{} is not a valid bilateral controller config",
-                        path.display()
-                    )
-                })?;
-            }
+            let cfg = cell.config(out, seed, episodes)?;
+            let robot_id = cfg.robot_id.clone();
             let intent = cfg.validate()?;
             prepare_out(&cfg.out)?;
             let session = if no_zenoh {
@@ -139,14 +205,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 Some(open_session(&net)?)
             };
             let _token = match &session {
-                Some(s) => Some(
-                    s.liveliness()
-                        .declare_token(edge_liveliness(&robot_id))
-                        .wait()
-                        .map_err(|e| {
-                            anyhow::anyhow!("cannot declare the edge liveliness token: {e}")
-                        })?,
-                ),
+                Some(s) => Some(edge_token(s, &robot_id)?),
                 None => None,
             };
             let bar = ProgressBar::new(episodes as u64);
@@ -190,6 +249,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Run {
+            cell,
+            trials,
+            seed,
+            out,
+            blend,
+            ensemble_m,
+            wait_brain_s,
+            max_duration_s,
+            json,
+            net,
+        } => {
+            let mut cell = cell.config(out, seed, trials)?;
+            cell.max_duration_s = max_duration_s;
+            let mut cfg = RunConfig::new(cell);
+            cfg.blend = match blend {
+                BlendArg::Ensemble => Blend::Ensemble { m: ensemble_m },
+                BlendArg::Newest => Blend::NewestWins,
+            };
+            cfg.wait_brain_s = wait_brain_s;
+            cfg.validate()?;
+            prepare_out(&cfg.cell.out)?;
+            run_trials(&cfg, &net, json)
+        }
         Command::Inspect { file, json } => {
             let report = inspect(&file)?;
             if json {
@@ -204,6 +287,76 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             camera_height,
         } => bilat_edge::bench::run(camera_width, camera_height),
     }
+}
+
+fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> {
+    let session = open_session(net)?;
+    let _token = edge_token(&session, &cfg.cell.robot_id)?;
+    let brains = BrainWatch::start(&session)?;
+    let bar = ProgressBar::new(cfg.cell.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} trials  {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut ok = 0;
+    for i in 0..cfg.cell.episodes {
+        if brains.count() == 0 {
+            bar.set_message(format!(
+                "waiting up to {:.0} s for a brain (bilat-brain serve) on bilat/@brain/*",
+                cfg.wait_brain_s
+            ));
+            bar.tick();
+            if !brains.wait(std::time::Duration::from_secs_f64(cfg.wait_brain_s)) {
+                bar.finish_and_clear();
+                anyhow::bail!(
+                    "no brain appeared within {:.0} s: start `bilat-brain serve --model <dir>` \
+                     (same --connect/--listen endpoints), or raise --wait-brain-s",
+                    cfg.wait_brain_s
+                );
+            }
+        }
+        let progress = |k: usize, t: f64, mode: &str| {
+            bar.set_message(format!("trial {} t={t:5.2}s {mode}", k + 1));
+            bar.tick();
+        };
+        let o = run_trial(cfg, i, &session, &brains, &progress)?;
+        bar.inc(1);
+        ok += usize::from(o.success);
+        let ms = |v: Option<(f64, f64)>| match v {
+            Some((a, b)) => format!("{:.1}/{:.1} ms", a * 1e3, b * 1e3),
+            None => "–".to_owned(),
+        };
+        let line = format!(
+            "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), late ticks {}",
+            o.path.display(),
+            o.seed,
+            stages_text(&o.stages),
+            if o.success { "SUCCESS" } else { "FAILED" },
+            o.chunks_accepted,
+            o.chunks_rejected,
+            o.hold_s,
+            ms(o.round_trip_s),
+            ms(o.wire_s),
+            o.late_ticks
+        );
+        if bar.is_hidden() {
+            println!("{line}");
+        } else {
+            bar.println(line);
+        }
+        if json {
+            println!("{}", serde_json::to_string(&o)?);
+        }
+    }
+    bar.finish_and_clear();
+    println!(
+        "{ok}/{} trials stacked the cup; files in {}",
+        cfg.cell.episodes,
+        cfg.cell.out.display()
+    );
+    Ok(())
 }
 
 fn stages_text(stages: &[Option<f64>; 3]) -> String {

@@ -41,7 +41,9 @@ use std::thread::JoinHandle;
 
 use bilat_schemas::cdr::{self, RosMessage};
 use bilat_schemas::keys::{RobotId, Stream};
-use bilat_schemas::msg::{EpisodeMeta, Image, JointState, StringMsg, Time};
+use bilat_schemas::msg::{
+    ActionChunk, EdgeStatus, EpisodeMeta, Header, Image, JointState, Observation, StringMsg, Time,
+};
 use bilat_schemas::robot::RobotSpec;
 use zenoh::Wait;
 
@@ -141,6 +143,22 @@ pub enum TapMsg {
         /// The instruction text.
         text: String,
     },
+    /// An action chunk as received from the brain (CDR bytes, recorded as they came; MCAP
+    /// only, never re-published). Autonomous recordings only.
+    Chunk {
+        /// Sim time of receipt [ns] (its header stamp is the observation it answers, so the
+        /// latency is `stamp_ns − header.stamp`).
+        stamp_ns: u64,
+        /// The payload.
+        bytes: Vec<u8>,
+    },
+    /// The autonomous controller's state (recorded and published). Autonomous recordings only.
+    Status {
+        /// Sim time [ns].
+        stamp_ns: u64,
+        /// The state.
+        status: Box<EdgeStatus>,
+    },
     /// Episode metadata: once at the start and once at the end with `finished = true` and the
     /// outcome; the final one is also written as the MCAP metadata record
     /// [`EPISODE_METADATA_NAME`].
@@ -169,6 +187,10 @@ pub struct RecorderConfig {
     /// Largest uncompressed chunk [bytes]; a chunk also closes when it reaches this. Default
     /// 1 MiB.
     pub chunk_size_bytes: u64,
+    /// Autonomous mode: record `/action_chunk` and `/status` too, and publish an
+    /// `Observation` (latest follower state + every camera's frame + the instruction) on
+    /// Zenoh each time the last camera's frame of a tick arrives. Default false.
+    pub autonomous: bool,
 }
 
 impl RecorderConfig {
@@ -181,6 +203,7 @@ impl RecorderConfig {
             queue_capacity: DEFAULT_QUEUE_CAPACITY,
             flush_every_messages: DEFAULT_FLUSH_EVERY_MESSAGES,
             chunk_size_bytes: DEFAULT_CHUNK_SIZE_BYTES,
+            autonomous: false,
         }
     }
 
@@ -466,6 +489,15 @@ const SLOT_INSTRUCTION: usize = 2;
 const SLOT_META: usize = 3;
 const SLOT_FIRST_CAMERA: usize = 4;
 
+/// Observation assembly (autonomous recordings).
+struct Observer {
+    publisher: Option<zenoh::pubsub::Publisher<'static>>,
+    msg: Observation,
+    /// Cameras filled for the current frame stamp.
+    filled: usize,
+    published: u64,
+}
+
 /// The writer side, owned by the recorder thread.
 struct Sink {
     path: PathBuf,
@@ -487,6 +519,10 @@ struct Sink {
     image: Image,
     /// Reused instruction message.
     text: StringMsg,
+    /// Slots of `/action_chunk` and `/status` (autonomous recordings).
+    chunk_slot: Option<usize>,
+    status_slot: Option<usize>,
+    observer: Option<Observer>,
 }
 
 fn mcap_error(path: &Path, what: &str, e: mcap::McapError) -> EdgeError {
@@ -532,6 +568,15 @@ impl Sink {
         for name in &cfg.spec.cameras {
             streams.push((Stream::camera(name)?, image_schema));
         }
+        let (mut chunk_slot, mut status_slot) = (None, None);
+        if cfg.autonomous {
+            let chunk_schema = add_schema::<ActionChunk>(&mut mcap, &path)?;
+            let status_schema = add_schema::<EdgeStatus>(&mut mcap, &path)?;
+            chunk_slot = Some(streams.len());
+            streams.push((Stream::ActionChunk, chunk_schema));
+            status_slot = Some(streams.len());
+            streams.push((Stream::Status, status_schema));
+        }
         let mut slots = Vec::with_capacity(streams.len());
         for (stream, schema_id) in streams {
             let topic = stream.topic();
@@ -539,6 +584,8 @@ impl Sink {
                 .add_channel(schema_id, &topic, "cdr", &BTreeMap::new())
                 .map_err(|e| mcap_error(&path, &format!("adding channel {topic} to"), e))?;
             let publisher = match &session {
+                // Chunks come from the brain: re-publishing them would loop back.
+                Some(_) if stream == Stream::ActionChunk => None,
                 Some(s) => {
                     let key = stream.key(&cfg.robot_id);
                     let publisher = s
@@ -572,6 +619,50 @@ impl Sink {
             encoding: "rgb8".to_owned(),
             ..Image::default()
         };
+        let observer = if cfg.autonomous {
+            let publisher = match &session {
+                Some(s) => {
+                    let key = Stream::Observation.key(&cfg.robot_id);
+                    Some(
+                        s.declare_publisher(key.clone())
+                            .congestion_control(zenoh::qos::CongestionControl::Drop)
+                            .wait()
+                            .map_err(|e| {
+                                EdgeError::Zenoh(format!("declaring a publisher on {key}: {e}"))
+                            })?,
+                    )
+                }
+                None => None,
+            };
+            let mut msg = Observation {
+                robot_model: cfg.spec.model.clone(),
+                follower: joints.clone(),
+                ..Observation::default()
+            };
+            cfg.robot_id.as_str().clone_into(&mut msg.header.frame_id);
+            "follower".clone_into(&mut msg.follower.header.frame_id);
+            msg.images = cfg
+                .spec
+                .cameras
+                .iter()
+                .map(|name| Image {
+                    header: Header {
+                        frame_id: name.clone(),
+                        ..Header::default()
+                    },
+                    encoding: "rgb8".to_owned(),
+                    ..Image::default()
+                })
+                .collect();
+            Some(Observer {
+                publisher,
+                msg,
+                filled: 0,
+                published: 0,
+            })
+        } else {
+            None
+        };
         Ok(Self {
             path,
             mcap,
@@ -587,6 +678,9 @@ impl Sink {
             joints,
             image,
             text: StringMsg::default(),
+            chunk_slot,
+            status_slot,
+            observer,
         })
     }
 
@@ -600,6 +694,17 @@ impl Sink {
                 self.encode_joints(stamp_ns, &leader, "leader")?;
                 self.write(SLOT_LEADER, stamp_ns)?;
                 self.encode_joints(stamp_ns, &follower, "follower")?;
+                if let Some(o) = &mut self.observer {
+                    let f = &mut o.msg.follower;
+                    let n = f.name.len();
+                    f.header.stamp = Time::from_nanos(stamp_ns);
+                    f.position.clear();
+                    f.position.extend_from_slice(&follower.angle[..n]);
+                    f.velocity.clear();
+                    f.velocity.extend_from_slice(&follower.velocity[..n]);
+                    f.effort.clear();
+                    f.effort.extend_from_slice(&follower.torque[..n]);
+                }
                 self.write(SLOT_FOLLOWER, stamp_ns)
             }
             TapMsg::Image {
@@ -629,11 +734,47 @@ impl Sink {
                 self.image.height = height;
                 self.image.step = 3 * width;
                 self.image.is_bigendian = 0;
+                if let Some(o) = &mut self.observer {
+                    let img = &mut o.msg.images[camera];
+                    img.header.stamp = Time::from_nanos(stamp_ns);
+                    img.width = width;
+                    img.height = height;
+                    img.step = 3 * width;
+                    img.data.clear();
+                    img.data.extend_from_slice(&rgb);
+                    o.filled += 1;
+                }
                 self.image.data = rgb;
                 cdr::encode_into(&self.image, &mut self.buf)?;
-                self.write(SLOT_FIRST_CAMERA + camera, stamp_ns)
+                self.write(SLOT_FIRST_CAMERA + camera, stamp_ns)?;
+                if camera + 1 == self.camera_names.len() {
+                    self.publish_observation(stamp_ns)?;
+                }
+                Ok(())
+            }
+            TapMsg::Chunk { stamp_ns, bytes } => {
+                let Some(slot) = self.chunk_slot else {
+                    return Err(EdgeError::Config(
+                        "an action chunk sent to a recorder not configured as autonomous".into(),
+                    ));
+                };
+                self.buf.clear();
+                self.buf.extend_from_slice(&bytes);
+                self.write(slot, stamp_ns)
+            }
+            TapMsg::Status { stamp_ns, status } => {
+                let Some(slot) = self.status_slot else {
+                    return Err(EdgeError::Config(
+                        "a status sent to a recorder not configured as autonomous".into(),
+                    ));
+                };
+                cdr::encode_into(status.as_ref(), &mut self.buf)?;
+                self.write(slot, stamp_ns)
             }
             TapMsg::Instruction { stamp_ns, text } => {
+                if let Some(o) = &mut self.observer {
+                    o.msg.instruction.clone_from(&text);
+                }
                 self.text.data = text;
                 cdr::encode_into(&self.text, &mut self.buf)?;
                 self.write(SLOT_INSTRUCTION, stamp_ns)
@@ -658,6 +799,32 @@ impl Sink {
                 Ok(())
             }
         }
+    }
+
+    /// Publishes the assembled observation if every camera's frame of this stamp is in.
+    fn publish_observation(&mut self, stamp_ns: u64) -> Result<(), EdgeError> {
+        let Some(o) = &mut self.observer else {
+            return Ok(());
+        };
+        let complete = o.filled == o.msg.images.len();
+        o.filled = 0;
+        if !complete {
+            return Ok(());
+        }
+        o.msg.header.stamp = Time::from_nanos(stamp_ns);
+        o.msg.seq = o.published;
+        o.msg.sent_wall_ns = wall_clock_ns();
+        cdr::encode_into(&o.msg, &mut self.buf)?;
+        o.published += 1;
+        if let Some(p) = &o.publisher
+            && let Err(e) = p.put(self.buf.as_slice()).wait()
+        {
+            if self.zenoh_errors == 0 {
+                tracing::warn!("Zenoh put of an observation failed: {e}");
+            }
+            self.zenoh_errors += 1;
+        }
+        Ok(())
     }
 
     fn encode_joints(
@@ -748,6 +915,13 @@ impl Sink {
             zenoh_errors: self.zenoh_errors,
         })
     }
+}
+
+/// Wall clock [ns since the Unix epoch] (0 if the clock is before it).
+pub fn wall_clock_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 fn add_schema<M: RosMessage>(

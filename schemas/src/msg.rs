@@ -335,6 +335,8 @@ pub struct EdgeStatus {
     pub last_round_trip_s: f64,
     /// Time spent in hold so far \[s\].
     pub hold_s: f64,
+    /// Largest |commanded torque| / limit since the previous status.
+    pub max_torque_ratio: f64,
 }
 
 ros_message!(Time, "builtin_interfaces/msg/Time");
@@ -508,6 +510,7 @@ mod tests {
             last_rejection: "NaN in torque".into(),
             last_round_trip_s: 0.004,
             hold_s: 0.25,
+            max_torque_ratio: 0.5,
         });
     }
 

@@ -60,6 +60,17 @@ pub fn masked_l1(pred: &Tensor, target: &Tensor, pad: &Tensor) -> candle_core::R
     abs.sum_all()?.div(&count)
 }
 
+/// Scales each row of `(B, L)` to unit root-mean-square (`x · √L / ‖x‖`, all-zero rows stay
+/// zero). Text encoders differ wildly in output scale (a unit-norm sentence embedding has
+/// components of ~1/√L, SigLIP's pooled output tens); without this the language token enters
+/// the encoder an order of magnitude weaker than the normalised state token and training
+/// learns to ignore it.
+pub fn rms_normalised(x: &Tensor) -> candle_core::Result<Tensor> {
+    let l = x.dim(D::Minus1)? as f64;
+    let norm = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.maximum(1e-6)?;
+    x.broadcast_div(&norm)? * l.sqrt()
+}
+
 /// The ACT policy. Tensor names (under the `VarBuilder` given to [`Act::new`]) follow lerobot
 /// where there is an equivalent; the backbone is under `backbone.` with torchvision names.
 #[derive(Debug, Clone)]
@@ -275,7 +286,7 @@ impl Act {
             self.state_proj.forward(state)?.unsqueeze(1)?,
         ];
         if let (Some(p), Some(l)) = (&self.language_proj, language) {
-            tokens.push(p.forward(l)?.unsqueeze(1)?);
+            tokens.push(p.forward(&rms_normalised(l)?)?.unsqueeze(1)?);
         }
         tokens.push(img_tokens);
         // (B, S_enc, D)

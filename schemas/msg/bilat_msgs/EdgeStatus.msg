@@ -17,3 +17,6 @@ string last_rejection
 float64 last_round_trip_s
 # Simulation time spent in hold so far [s].
 float64 hold_s
+# Largest |commanded follower torque| / the joint's torque limit since the previous status
+# (every joint; ≤ 1 by construction: the command is clamped).
+float64 max_torque_ratio

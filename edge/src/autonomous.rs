@@ -1,0 +1,428 @@
+//! Autonomous execution (DESIGN §5): the follower tracks the policy's predicted leader under
+//! the follower half of the 4ch law; action chunks from the brain are checked, aligned to the
+//! edge clock, blended and interpolated to 1 kHz; a watchdog holds the arm when no valid chunk
+//! covers the present.
+//!
+//! The edge knows nothing of what an instruction means here: it forwards the text in every
+//! observation and executes whatever leader trajectory comes back.
+//!
+//! Data flow: Zenoh callback thread → [`check_chunk`] → bounded queue (never blocks) → the
+//! 1 kHz loop drains it into the [`Blender`] each tick → [`Blender::reference`] → follower
+//! torque. Nothing in the loop waits on the network.
+
+use std::collections::VecDeque;
+
+use bilat_schemas::cdr;
+use bilat_schemas::keys::RobotId;
+use bilat_schemas::msg::ActionChunk;
+use bilat_schemas::robot::RobotSpec;
+
+use crate::controller::{MAX_JOINTS, Reference};
+
+/// How overlapping chunks are combined.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Blend {
+    /// ACT's temporal ensembling: every chunk covering now contributes with weight
+    /// `w_i = exp(−m·i)`, `i = 0` the oldest.
+    Ensemble {
+        /// The decay m per chunk (ACT uses 0.01; larger trusts the newest chunks less).
+        m: f64,
+    },
+    /// Only the newest chunk covering now.
+    NewestWins,
+}
+
+impl Default for Blend {
+    fn default() -> Self {
+        Self::Ensemble { m: 0.01 }
+    }
+}
+
+/// Slack on the joint angle limits when checking a chunk [rad].
+pub const ANGLE_SLACK_RAD: f64 = 0.05;
+/// Slack factor on the velocity limits when checking a chunk.
+pub const VELOCITY_SLACK: f64 = 1.5;
+/// Longest chunk accepted [actions].
+pub const MAX_STEPS: usize = 4096;
+
+/// A checked action chunk, times on the edge clock.
+#[derive(Debug, Clone)]
+pub struct Chunk {
+    /// Time of action 0 (the observation it answers) [s].
+    pub t0_s: f64,
+    /// Time between actions [s].
+    pub period_s: f64,
+    /// Number of actions.
+    pub steps: usize,
+    /// Joints per action.
+    pub dof: usize,
+    /// θ, θ̇, τ: steps × dof each.
+    pub angle: Vec<f64>,
+    /// θ̇ [rad/s].
+    pub velocity: Vec<f64>,
+    /// τ [N·m].
+    pub torque: Vec<f64>,
+    /// `observation_sent_wall_ns` echoed by the brain.
+    pub observation_sent_wall_ns: u64,
+    /// Edge wall clock at receipt [ns].
+    pub received_wall_ns: u64,
+    /// Brain queue and model time [s].
+    pub queue_s: f64,
+    /// Forward pass [s].
+    pub model_s: f64,
+    /// The payload as received, for the recording (taken once recorded).
+    pub bytes: Vec<u8>,
+}
+
+impl Chunk {
+    /// Time of the last action [s].
+    pub fn end_s(&self) -> f64 {
+        self.t0_s + (self.steps - 1) as f64 * self.period_s
+    }
+
+    /// Whether `t` lies within the chunk.
+    pub fn covers(&self, t: f64) -> bool {
+        t >= self.t0_s - 1e-9 && t <= self.end_s() + 1e-9
+    }
+
+    /// Observation put → chunk received, edge wall clock [s].
+    pub fn round_trip_s(&self) -> f64 {
+        self.received_wall_ns
+            .saturating_sub(self.observation_sent_wall_ns) as f64
+            * 1e-9
+    }
+
+    /// Linear interpolation at `t` (clamped to the chunk) added with weight `w` into `out`.
+    fn accumulate(&self, t: f64, w: f64, out: &mut Reference) {
+        let u = ((t - self.t0_s) / self.period_s).clamp(0.0, (self.steps - 1) as f64);
+        let i = (u.floor() as usize).min(self.steps - 1);
+        let j = (i + 1).min(self.steps - 1);
+        let frac = u - i as f64;
+        let d = self.dof;
+        for k in 0..d {
+            let lerp = |v: &[f64]| v[i * d + k] * (1.0 - frac) + v[j * d + k] * frac;
+            out.angle[k] += w * lerp(&self.angle);
+            out.velocity[k] += w * lerp(&self.velocity);
+            out.torque[k] += w * lerp(&self.torque);
+        }
+    }
+}
+
+/// Decodes and checks a chunk payload for `robot`: it must name this robot, carry the spec's
+/// joints in order, be non-empty with a positive period, and every value must be finite and
+/// within the joint limits (angles with [`ANGLE_SLACK_RAD`], velocities ×[`VELOCITY_SLACK`],
+/// torques within the torque limit). Returns the reason otherwise.
+pub fn check_chunk(
+    bytes: &[u8],
+    robot: &RobotId,
+    spec: &RobotSpec,
+    received_wall_ns: u64,
+) -> Result<Chunk, String> {
+    let m: ActionChunk = cdr::decode(bytes).map_err(|e| format!("undecodable: {e}"))?;
+    if m.header.frame_id != robot.as_str() {
+        return Err(format!(
+            "chunk for robot {:?}, this is {robot}",
+            m.header.frame_id
+        ));
+    }
+    let names = spec.joint_names();
+    if m.joint_names != names {
+        return Err(format!(
+            "joints {:?} do not match the robot spec {:?}",
+            m.joint_names, names
+        ));
+    }
+    let steps = m.steps as usize;
+    if steps == 0 || steps > MAX_STEPS {
+        return Err(format!("{steps} steps (1 to {MAX_STEPS} accepted)"));
+    }
+    if !(m.period_s.is_finite() && m.period_s > 0.0 && m.period_s <= 1.0) {
+        return Err(format!("period {} s (0 to 1 s accepted)", m.period_s));
+    }
+    let dof = names.len();
+    for (what, v) in [
+        ("angle", &m.angle),
+        ("velocity", &m.velocity),
+        ("torque", &m.torque),
+    ] {
+        if v.len() != steps * dof {
+            return Err(format!(
+                "{what} has {} values, {steps} steps × {dof} joints need {}",
+                v.len(),
+                steps * dof
+            ));
+        }
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(format!(
+                "non-finite {what} at step {} joint {}",
+                i / dof,
+                i % dof
+            ));
+        }
+    }
+    for (k, j) in spec.joints().enumerate() {
+        for s in 0..steps {
+            let (a, v, t) = (
+                m.angle[s * dof + k],
+                m.velocity[s * dof + k],
+                m.torque[s * dof + k],
+            );
+            if a < j.lower_rad - ANGLE_SLACK_RAD || a > j.upper_rad + ANGLE_SLACK_RAD {
+                return Err(format!(
+                    "{} angle {a:.3} rad at step {s} outside its limits [{:.3}, {:.3}]",
+                    j.name, j.lower_rad, j.upper_rad
+                ));
+            }
+            if v.abs() > j.max_velocity_rad_s * VELOCITY_SLACK {
+                return Err(format!(
+                    "{} velocity {v:.3} rad/s at step {s} over its limit {:.3}",
+                    j.name, j.max_velocity_rad_s
+                ));
+            }
+            if t.abs() > j.max_torque_nm {
+                return Err(format!(
+                    "{} torque {t:.3} N·m at step {s} over its limit {:.3}",
+                    j.name, j.max_torque_nm
+                ));
+            }
+        }
+    }
+    Ok(Chunk {
+        t0_s: m.header.stamp.as_secs_f64(),
+        period_s: m.period_s,
+        steps,
+        dof,
+        angle: m.angle,
+        velocity: m.velocity,
+        torque: m.torque,
+        observation_sent_wall_ns: m.observation_sent_wall_ns,
+        received_wall_ns,
+        queue_s: m.queue_s,
+        model_s: m.model_s,
+        bytes: bytes.to_vec(),
+    })
+}
+
+/// The chunks that may still cover the present, oldest first, and the blend over them.
+#[derive(Debug)]
+pub struct Blender {
+    chunks: VecDeque<Chunk>,
+    capacity: usize,
+    blend: Blend,
+    dof: usize,
+}
+
+impl Blender {
+    /// Keeps at most `capacity` chunks (the oldest go first).
+    pub fn new(blend: Blend, dof: usize, capacity: usize) -> Self {
+        assert!(dof <= MAX_JOINTS, "at most {MAX_JOINTS} joints");
+        Self {
+            chunks: VecDeque::with_capacity(capacity.max(1)),
+            capacity: capacity.max(1),
+            blend,
+            dof,
+        }
+    }
+
+    /// Adds a chunk, keeping them ordered by observation time. Returns the chunk pushed out to
+    /// make room, if any (so the caller decides where it is freed).
+    pub fn push(&mut self, chunk: Chunk) -> Option<Chunk> {
+        let out = if self.chunks.len() == self.capacity {
+            self.chunks.pop_front()
+        } else {
+            None
+        };
+        let at = self
+            .chunks
+            .iter()
+            .rposition(|c| c.t0_s <= chunk.t0_s)
+            .map_or(0, |i| i + 1);
+        self.chunks.insert(at, chunk);
+        out
+    }
+
+    /// Drops the chunks that end before `t` (one per call, so freeing stays bounded per tick).
+    pub fn prune(&mut self, t: f64) -> Option<Chunk> {
+        let i = self.chunks.iter().position(|c| c.end_s() < t - 1e-9)?;
+        self.chunks.remove(i)
+    }
+
+    /// Forgets every chunk (e.g. the brain is gone).
+    pub fn clear(&mut self) {
+        self.chunks.clear();
+    }
+
+    /// Latest end time of the chunks held [s].
+    pub fn horizon_s(&self) -> Option<f64> {
+        self.chunks.iter().map(Chunk::end_s).reduce(f64::max)
+    }
+
+    /// The blended reference at `t`, or `None` when no chunk covers `t`.
+    pub fn reference(&self, t: f64, out: &mut Reference) -> bool {
+        *out = Reference::zeros(self.dof);
+        match self.blend {
+            Blend::NewestWins => {
+                let Some(c) = self.chunks.iter().rev().find(|c| c.covers(t)) else {
+                    return false;
+                };
+                c.accumulate(t, 1.0, out);
+                true
+            }
+            Blend::Ensemble { m } => {
+                let mut total = 0.0;
+                for (i, c) in self.chunks.iter().filter(|c| c.covers(t)).enumerate() {
+                    let w = (-m * i as f64).exp();
+                    c.accumulate(t, w, out);
+                    total += w;
+                }
+                if total == 0.0 {
+                    return false;
+                }
+                for k in 0..self.dof {
+                    out.angle[k] /= total;
+                    out.velocity[k] /= total;
+                    out.torque[k] /= total;
+                }
+                true
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use bilat_schemas::msg::{Header, Time};
+
+    fn spec() -> RobotSpec {
+        RobotSpec::open_manipulator_x()
+    }
+
+    fn chunk_msg(robot: &str, t0: f64, steps: usize, value: f64) -> ActionChunk {
+        let s = spec();
+        let dof = s.dof();
+        ActionChunk {
+            header: Header {
+                stamp: Time::from_secs_f64(t0),
+                frame_id: robot.into(),
+            },
+            model_id: "m@0".into(),
+            period_s: 0.01,
+            steps: steps as u32,
+            joint_names: s.joint_names(),
+            angle: (0..steps)
+                .flat_map(|_| s.joints().map(|j| 0.5 * (j.lower_rad + j.upper_rad) + value))
+                .collect(),
+            velocity: vec![0.0; steps * dof],
+            torque: vec![0.01; steps * dof],
+            ..ActionChunk::default()
+        }
+    }
+
+    fn check(m: &ActionChunk) -> Result<Chunk, String> {
+        let bytes = cdr::encode(m).unwrap();
+        check_chunk(&bytes, &RobotId::new("cell-1").unwrap(), &spec(), 0)
+    }
+
+    #[test]
+    fn a_good_chunk_passes() {
+        let c = check(&chunk_msg("cell-1", 1.0, 20, 0.1)).unwrap();
+        assert_eq!(c.steps, 20);
+        assert!((c.end_s() - 1.19).abs() < 1e-9);
+        assert!(c.covers(1.05) && !c.covers(1.2));
+    }
+
+    #[test]
+    fn bad_chunks_are_rejected_with_a_reason() {
+        assert!(
+            check(&chunk_msg("cell-2", 1.0, 20, 0.1))
+                .unwrap_err()
+                .contains("cell-2")
+        );
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.torque[7] = f64::NAN;
+        assert!(check(&m).unwrap_err().contains("non-finite torque"));
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.angle.pop();
+        assert!(check(&m).unwrap_err().contains("angle has"));
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.joint_names.reverse();
+        assert!(check(&m).unwrap_err().contains("robot spec"));
+        assert!(
+            check(&chunk_msg("cell-1", 1.0, 20, 50.0))
+                .unwrap_err()
+                .contains("limits")
+        );
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.torque[0] = 1e3;
+        assert!(check(&m).unwrap_err().contains("torque"));
+        let mut m = chunk_msg("cell-1", 1.0, 0, 0.1);
+        m.angle.clear();
+        assert!(check(&m).unwrap_err().contains("steps"));
+        let err = check_chunk(b"garbage", &RobotId::new("cell-1").unwrap(), &spec(), 0);
+        assert!(err.unwrap_err().contains("undecodable"));
+    }
+
+    #[test]
+    fn interpolates_between_actions() {
+        let mut m = chunk_msg("cell-1", 0.0, 3, 0.0);
+        let dof = spec().dof();
+        let mid = m.angle[0];
+        for s in 0..3 {
+            for k in 0..dof {
+                m.angle[s * dof + k] += s as f64 * 0.1;
+            }
+        }
+        let mut b = Blender::new(Blend::NewestWins, dof, 8);
+        b.push(check(&m).unwrap());
+        let mut r = Reference::zeros(dof);
+        assert!(b.reference(0.015, &mut r));
+        assert!((r.angle[0] - mid - 0.15).abs() < 1e-9, "{}", r.angle[0]);
+        assert!(b.reference(0.02, &mut r));
+        assert!((r.angle[0] - mid - 0.2).abs() < 1e-9);
+        assert!(!b.reference(0.0201, &mut r));
+    }
+
+    #[test]
+    fn ensembling_weights_the_oldest_most_and_newest_wins_takes_the_newest() {
+        let dof = spec().dof();
+        let old = check(&chunk_msg("cell-1", 0.0, 20, 0.0)).unwrap();
+        let new = check(&chunk_msg("cell-1", 0.05, 20, 1.0)).unwrap();
+        let m = 0.5;
+        let mut b = Blender::new(Blend::Ensemble { m }, dof, 8);
+        b.push(new.clone());
+        b.push(old.clone()); // out of order: still sorted by time
+        let mut r = Reference::zeros(dof);
+        assert!(b.reference(0.1, &mut r));
+        let w1 = (-m).exp();
+        assert!(
+            (r.angle[0] - w1 / (1.0 + w1)).abs() < 1e-9,
+            "{}",
+            r.angle[0]
+        );
+        // Only the newer covers 0.2 s.
+        assert!(b.reference(0.2, &mut r));
+        assert!((r.angle[0] - 1.0).abs() < 1e-12);
+        let mut n = Blender::new(Blend::NewestWins, dof, 8);
+        n.push(old);
+        n.push(new);
+        assert!(n.reference(0.1, &mut r));
+        assert!((r.angle[0] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn capacity_and_pruning() {
+        let dof = spec().dof();
+        let mut b = Blender::new(Blend::NewestWins, dof, 2);
+        for k in 0..3 {
+            b.push(check(&chunk_msg("cell-1", f64::from(k) * 0.01, 20, 0.0)).unwrap());
+        }
+        assert_eq!(b.chunks.len(), 2);
+        assert!(b.prune(0.5).is_some());
+        assert!(b.prune(0.5).is_some());
+        assert!(b.prune(0.5).is_none());
+        assert!(b.horizon_s().is_none());
+    }
+}

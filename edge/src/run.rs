@@ -1,0 +1,607 @@
+//! `bilat-edge run`: autonomous trials. The cell runs in real time (1 kHz paced to the wall
+//! clock), publishes an observation at the camera rate, executes the brain's action chunks
+//! through [`crate::autonomous`], holds when none is valid, and records every trial to MCAP
+//! like a demonstration (leader = the reference the follower tracked) plus the chunks received
+//! and the controller state.
+
+use std::collections::HashSet;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use bilat_schemas::SCHEMA_VERSION;
+use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
+use bilat_schemas::msg::{EdgeStatus, EpisodeMeta, Header, Time};
+use bilat_schemas::robot::RobotSpec;
+use bilat_sim::camera::{Renderer, cup_cell_cameras};
+use bilat_sim::omx;
+use bilat_sim::stages::{CupStages, STAGE_NAMES};
+use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
+use zenoh::Wait as _;
+
+use crate::EdgeError;
+use crate::autonomous::{Blend, Blender, Chunk, check_chunk};
+use crate::collect::{CollectConfig, gravity};
+use crate::controller::{BilateralController, Reference};
+use crate::recorder::{
+    JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg, wall_clock_ns,
+};
+
+/// Settings of an autonomous run.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    /// The cell: task, instruction (forwarded, never interpreted), trials (`episodes`), seeds,
+    /// output folder, robot id, cameras, controller, longest trial.
+    pub cell: CollectConfig,
+    /// How overlapping chunks are blended.
+    pub blend: Blend,
+    /// How long to wait for a brain before a trial starts [s]. Default 60.
+    pub wait_brain_s: f64,
+    /// Chunks kept for blending. Default 32.
+    pub chunk_capacity: usize,
+    /// A trial ends this long after its last stage is reached [s]. Default 0.5.
+    pub settle_s: f64,
+}
+
+impl RunConfig {
+    /// Defaults around a cell configuration.
+    pub fn new(cell: CollectConfig) -> Self {
+        Self {
+            cell,
+            blend: Blend::default(),
+            wait_brain_s: 60.0,
+            chunk_capacity: 32,
+            settle_s: 0.5,
+        }
+    }
+
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), EdgeError> {
+        self.cell.validate_cell()?;
+        if let Blend::Ensemble { m } = self.blend
+            && !(m.is_finite() && m >= 0.0)
+        {
+            return Err(EdgeError::Config(format!(
+                "ensembling m = {m}: must be finite and ≥ 0"
+            )));
+        }
+        if !(self.wait_brain_s.is_finite() && self.wait_brain_s >= 0.0) {
+            return Err(EdgeError::Config("--wait-brain-s must be ≥ 0".into()));
+        }
+        if self.chunk_capacity == 0 {
+            return Err(EdgeError::Config("chunk capacity must be ≥ 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// How one trial went.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrialOutcome {
+    /// Seed.
+    pub seed: u64,
+    /// Sim time each stage was reached [s].
+    pub stages: [Option<f64>; 3],
+    /// All stages reached.
+    pub success: bool,
+    /// Grasp window [s].
+    pub grasp_s: Option<(f64, f64)>,
+    /// Trial duration [s].
+    pub duration_s: f64,
+    /// Chunks accepted / rejected.
+    pub chunks_accepted: u64,
+    /// Chunks rejected (undecodable, wrong robot or shape, NaN, limits, from another trial).
+    pub chunks_rejected: u64,
+    /// Time in hold [s].
+    pub hold_s: f64,
+    /// Round trip observation → chunk (edge wall clock): p50, p99 [s].
+    pub round_trip_s: Option<(f64, f64)>,
+    /// The wire share of it (round trip − brain queue − model): p50, p99 [s].
+    pub wire_s: Option<(f64, f64)>,
+    /// Ticks that started more than one period late.
+    pub late_ticks: u64,
+    /// The MCAP file.
+    pub path: std::path::PathBuf,
+    /// Messages the recorder could not take (queue full) — should be 0.
+    pub dropped: u64,
+}
+
+/// Counters shared with the Zenoh callback.
+#[derive(Debug, Default)]
+struct ChunkStats {
+    accepted: AtomicU64,
+    rejected: AtomicU64,
+    last_rejection: Mutex<String>,
+}
+
+impl ChunkStats {
+    fn reject(&self, why: String) {
+        let n = self.rejected.fetch_add(1, Ordering::Relaxed);
+        if n < 5 || n.is_power_of_two() {
+            tracing::warn!("rejected action chunk #{}: {why}", n + 1);
+        }
+        *self
+            .last_rejection
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner) = why;
+    }
+}
+
+/// The brains alive, from their liveliness tokens.
+#[derive(Debug, Clone)]
+pub struct BrainWatch {
+    alive: Arc<Mutex<HashSet<String>>>,
+    count: Arc<AtomicU64>,
+    /// Wall clock when the last brain went [ns since the epoch].
+    gone_wall_ns: Arc<AtomicU64>,
+    _sub: Arc<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl BrainWatch {
+    /// Subscribes to `bilat/@brain/*` (with history: brains already up count at once).
+    pub fn start(session: &zenoh::Session) -> Result<Self, EdgeError> {
+        let alive = Arc::new(Mutex::new(HashSet::new()));
+        let count = Arc::new(AtomicU64::new(0));
+        let gone_wall_ns = Arc::new(AtomicU64::new(0));
+        let (a, c, g) = (alive.clone(), count.clone(), gone_wall_ns.clone());
+        let sub = session
+            .liveliness()
+            .declare_subscriber(ANY_BRAIN_LIVELINESS)
+            .history(true)
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str().to_owned();
+                let mut set = a.lock().unwrap_or_else(PoisonError::into_inner);
+                match sample.kind() {
+                    zenoh::sample::SampleKind::Put => {
+                        if set.insert(key.clone()) {
+                            tracing::info!("brain up: {key}");
+                        }
+                    }
+                    zenoh::sample::SampleKind::Delete => {
+                        if set.remove(&key) {
+                            tracing::warn!("brain gone: {key}");
+                        }
+                    }
+                }
+                if set.is_empty() {
+                    g.store(wall_clock_ns(), Ordering::Release);
+                }
+                c.store(set.len() as u64, Ordering::Release);
+            })
+            .wait()
+            .map_err(|e| EdgeError::Zenoh(format!("subscribing to {ANY_BRAIN_LIVELINESS}: {e}")))?;
+        Ok(Self {
+            alive,
+            count,
+            gone_wall_ns,
+            _sub: Arc::new(sub),
+        })
+    }
+
+    /// Number of brains alive.
+    pub fn count(&self) -> u64 {
+        self.count.load(Ordering::Acquire)
+    }
+
+    /// How long ago the last brain went [ms] (meaningful while none is alive).
+    pub fn gone_ms_ago(&self) -> f64 {
+        wall_clock_ns().saturating_sub(self.gone_wall_ns.load(Ordering::Acquire)) as f64 * 1e-6
+    }
+
+    /// Names of the brains alive.
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = self
+            .alive
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .iter()
+            .cloned()
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// Waits up to `timeout` for at least one brain.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let t0 = Instant::now();
+        while self.count() == 0 {
+            if t0.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        true
+    }
+}
+
+/// Progress callback: (trial index, sim time, mode text).
+pub type Progress<'a> = &'a dyn Fn(usize, f64, &str);
+
+fn percentiles(v: &mut [f64]) -> Option<(f64, f64)> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    Some((at(0.5), at(0.99)))
+}
+
+/// The controller's mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    Autonomous,
+    Hold,
+}
+
+/// Runs one autonomous trial and records it.
+pub fn run_trial(
+    cfg: &RunConfig,
+    index: usize,
+    session: &zenoh::Session,
+    brains: &BrainWatch,
+    progress: Progress<'_>,
+) -> Result<TrialOutcome, EdgeError> {
+    let cell_cfg = &cfg.cell;
+    let seed = cell_cfg.seed + index as u64;
+    let path = cell_cfg.named_path("run-", index);
+    if path.exists() && !cell_cfg.force {
+        return Err(EdgeError::Config(format!(
+            "{} already exists: pass --force to overwrite it or choose another --out/--seed",
+            path.display()
+        )));
+    }
+    let robot = cell_cfg.robot_id.clone();
+    let mut cell = CupStackingCell::new(seed);
+    let spec: RobotSpec = cell.spec().clone();
+    let limits: Vec<f64> = spec.joints().map(|j| j.max_torque_nm).collect();
+    let mut controller = BilateralController::new(
+        &cell_cfg.controller,
+        &omx::NOMINAL_INERTIA_KG_M2,
+        omx::VISCOUS_FRICTION_NM_S,
+    )?;
+    let cameras = cup_cell_cameras();
+    let mut renderer = Renderer::new(&cell, cell_cfg.camera_width, cell_cfg.camera_height);
+    let mut rcfg = RecorderConfig::new(path.clone(), robot.clone(), spec.clone());
+    rcfg.autonomous = true;
+    let recorder = Recorder::start(rcfg, Some(session.clone()))?;
+    let tap = recorder.tap();
+
+    // Chunks: Zenoh callback → check → bounded queue → this loop.
+    let stats = Arc::new(ChunkStats::default());
+    let (tx, rx) = sync_channel::<Chunk>(64);
+    let trial_wall_ns = wall_clock_ns();
+    let sub = {
+        let (stats, robot, spec) = (stats.clone(), robot.clone(), spec.clone());
+        let key = Stream::ActionChunk.key(&robot);
+        session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                match check_chunk(&bytes, &robot, &spec, wall_clock_ns()) {
+                    Ok(c) if c.observation_sent_wall_ns < trial_wall_ns => {
+                        stats.reject("answers an observation of an earlier trial".into());
+                    }
+                    Ok(c) => {
+                        if tx.try_send(c).is_err() {
+                            stats.reject("edge chunk queue full".into());
+                        }
+                    }
+                    Err(why) => stats.reject(why),
+                }
+            })
+            .wait()
+            .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
+    };
+
+    let mut meta = EpisodeMeta {
+        schema_version: SCHEMA_VERSION.to_owned(),
+        task: cell_cfg.task.name().to_owned(),
+        robot_model: spec.model.clone(),
+        robot_id: robot.as_str().to_owned(),
+        instruction: cell_cfg.instruction.clone(),
+        mode: "autonomous".to_owned(),
+        seed,
+        finished: false,
+        joint_rate_hz: 1.0 / cell_cfg.controller.period_s,
+        camera_rate_hz: cell_cfg.camera_rate_hz,
+        camera_names: cameras.iter().map(|c| c.name.clone()).collect(),
+        camera_width: cell_cfg.camera_width as u32,
+        camera_height: cell_cfg.camera_height as u32,
+        robot_spec_json: serde_json::to_string(&spec)
+            .map_err(|e| EdgeError::Config(e.to_string()))?,
+        controller_config_json: serde_json::to_string(&cell_cfg.controller)
+            .map_err(|e| EdgeError::Config(e.to_string()))?,
+        stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
+        stage_reached: vec![false; 3],
+        stage_time_s: vec![f64::NAN; 3],
+        success: false,
+        duration_s: 0.0,
+        grasp_start_s: f64::NAN,
+        grasp_end_s: f64::NAN,
+    };
+    tap.send(TapMsg::Meta {
+        stamp_ns: 0,
+        meta: Box::new(meta.clone()),
+    })?;
+    tap.send(TapMsg::Instruction {
+        stamp_ns: 0,
+        text: cell_cfg.instruction.clone(),
+    })?;
+
+    let mut lp = Loop {
+        blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
+        mode: Mode::Hold,
+        reason: "no chunk yet".to_owned(),
+        hold: Reference::zeros(spec.dof()),
+        hold_ticks: 0,
+        round_trips: Vec::with_capacity(4096),
+        wire: Vec::with_capacity(4096),
+        last_rtt: f64::NAN,
+        max_ratio: 0.0,
+        stats,
+        robot,
+    };
+    let r = lp.run(
+        cfg,
+        &mut cell,
+        &mut controller,
+        &mut renderer,
+        &cameras,
+        &limits,
+        &tap,
+        &rx,
+        brains,
+        index,
+        progress,
+    );
+    drop(sub);
+    let (stages, duration_s, late_ticks) = r;
+
+    for k in 0..3 {
+        meta.stage_reached[k] = stages.reached_s[k].is_some();
+        meta.stage_time_s[k] = stages.reached_s[k].unwrap_or(f64::NAN);
+    }
+    meta.success = stages.success();
+    meta.finished = true;
+    meta.duration_s = duration_s;
+    let grasp_end = stages
+        .grasp_end_s
+        .or(stages.grasp_start_s.map(|_| duration_s));
+    meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
+    meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
+    tap.send(TapMsg::Meta {
+        stamp_ns: (duration_s * 1e9) as u64,
+        meta: Box::new(meta),
+    })?;
+    drop(tap);
+    let recording: RecordingSummary = recorder.finish()?;
+    Ok(TrialOutcome {
+        seed,
+        stages: stages.reached_s,
+        success: stages.success(),
+        grasp_s: stages.grasp_start_s.zip(grasp_end),
+        duration_s,
+        chunks_accepted: lp.stats.accepted.load(Ordering::Relaxed),
+        chunks_rejected: lp.stats.rejected.load(Ordering::Relaxed),
+        hold_s: lp.hold_ticks as f64 * STEP_S,
+        round_trip_s: percentiles(&mut lp.round_trips),
+        wire_s: percentiles(&mut lp.wire),
+        late_ticks,
+        path,
+        dropped: recording.dropped,
+    })
+}
+
+/// The state of the 1 kHz loop.
+struct Loop {
+    blender: Blender,
+    mode: Mode,
+    reason: String,
+    hold: Reference,
+    hold_ticks: u64,
+    round_trips: Vec<f64>,
+    wire: Vec<f64>,
+    last_rtt: f64,
+    max_ratio: f64,
+    stats: Arc<ChunkStats>,
+    robot: RobotId,
+}
+
+impl Loop {
+    fn status(&mut self, t: f64) -> TapMsg {
+        let status = EdgeStatus {
+            header: Header {
+                stamp: Time::from_secs_f64(t),
+                frame_id: self.robot.as_str().to_owned(),
+            },
+            mode: match self.mode {
+                Mode::Autonomous => "autonomous".to_owned(),
+                Mode::Hold => "hold".to_owned(),
+            },
+            reason: self.reason.clone(),
+            chunks_accepted: self.stats.accepted.load(Ordering::Relaxed),
+            chunks_rejected: self.stats.rejected.load(Ordering::Relaxed),
+            last_rejection: self
+                .stats
+                .last_rejection
+                .try_lock()
+                .map(|s| s.clone())
+                .unwrap_or_default(),
+            last_round_trip_s: self.last_rtt,
+            hold_s: self.hold_ticks as f64 * STEP_S,
+            max_torque_ratio: self.max_ratio,
+        };
+        self.max_ratio = 0.0;
+        TapMsg::Status {
+            stamp_ns: (t * 1e9).round() as u64,
+            status: Box::new(status),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run(
+        &mut self,
+        cfg: &RunConfig,
+        cell: &mut CupStackingCell,
+        controller: &mut BilateralController,
+        renderer: &mut Renderer,
+        cameras: &[bilat_sim::camera::Camera],
+        limits: &[f64],
+        tap: &crate::recorder::Tap,
+        rx: &Receiver<Chunk>,
+        brains: &BrainWatch,
+        index: usize,
+        progress: Progress<'_>,
+    ) -> (CupStages, f64, u64) {
+        let c = &cfg.cell;
+        let ticks_per_frame = (1.0 / (c.camera_rate_hz * c.controller.period_s)).round() as u64;
+        let max_ticks = (c.max_duration_s / STEP_S) as u64;
+        let mut stages = CupStages::default();
+        let (mut ql, mut vl, mut qf, mut vf) = (
+            [0.0; ARM_DOF],
+            [0.0; ARM_DOF],
+            [0.0; ARM_DOF],
+            [0.0; ARM_DOF],
+        );
+        let mut reference = Reference::zeros(ARM_DOF);
+        let mut late = 0u64;
+        let mut success_since: Option<f64> = None;
+        let mut brain_was_alive = brains.count() > 0;
+        cell.read(Role::Follower, &mut qf, &mut vf);
+        self.hold = Reference::hold(&qf);
+        tap.try_send(self.status(0.0));
+        let start = Instant::now();
+        for tick in 0..max_ticks {
+            let t = tick as f64 * STEP_S;
+            let deadline = start + Duration::from_micros(tick * 1000);
+            let now = Instant::now();
+            if deadline > now {
+                std::thread::sleep(deadline - now);
+            } else if now - deadline > Duration::from_millis(1) {
+                late += 1;
+            }
+            let stamp_ns = tick * 1_000_000;
+            cell.read(Role::Leader, &mut ql, &mut vl);
+            cell.read(Role::Follower, &mut qf, &mut vf);
+
+            while let Ok(mut chunk) = rx.try_recv() {
+                if chunk.t0_s > t + 0.05 {
+                    self.stats.reject(format!(
+                        "answers an observation at {:.3} s, later than now ({t:.3} s)",
+                        chunk.t0_s
+                    ));
+                    continue;
+                }
+                self.stats.accepted.fetch_add(1, Ordering::Relaxed);
+                let rtt = chunk.round_trip_s();
+                self.last_rtt = rtt;
+                self.round_trips.push(rtt);
+                self.wire.push(rtt - chunk.queue_s - chunk.model_s);
+                tap.try_send(TapMsg::Chunk {
+                    stamp_ns,
+                    bytes: std::mem::take(&mut chunk.bytes),
+                });
+                self.blender.push(chunk);
+            }
+            self.blender.prune(t);
+
+            let alive = brains.count() > 0;
+            if brain_was_alive && !alive {
+                self.blender.clear();
+            }
+            brain_was_alive = alive;
+            let valid = alive && self.blender.reference(t, &mut reference);
+            let new_mode = if valid { Mode::Autonomous } else { Mode::Hold };
+            if new_mode != self.mode {
+                if new_mode == Mode::Hold {
+                    self.hold = Reference::hold(&qf);
+                    self.reason = if alive {
+                        match self.blender.horizon_s() {
+                            Some(h) => {
+                                format!("no valid chunk covers {t:.3} s (latest ends {h:.3} s)")
+                            }
+                            None => format!("no valid chunk covers {t:.3} s"),
+                        }
+                    } else {
+                        format!(
+                            "brain gone: no brain liveliness token at {t:.3} s ({:.2} ms after the token was lost)",
+                            brains.gone_ms_ago()
+                        )
+                    };
+                    tracing::warn!("{}: hold: {}", self.robot, self.reason);
+                } else {
+                    self.reason.clear();
+                    tracing::info!("{}: autonomous at {t:.3} s", self.robot);
+                }
+                self.mode = new_mode;
+                tap.try_send(self.status(t));
+            }
+            if self.mode == Mode::Hold {
+                reference = self.hold;
+                self.hold_ticks += 1;
+            }
+            let gf = gravity(&qf);
+            let cmd = controller.follow(&reference, &qf, &gf, limits);
+            for (i, lim) in limits.iter().enumerate() {
+                self.max_ratio = self.max_ratio.max(cmd[i].abs() / lim);
+            }
+            let follower_tau: [f64; ARM_DOF] = std::array::from_fn(|j| cmd[j]);
+            // The leader arm is unused in autonomous mode: hold it up, damped.
+            let gl = gravity(&ql);
+            let leader_tau: [f64; ARM_DOF] = std::array::from_fn(|j| gl[j] - 0.01 * vl[j]);
+            cell.set_torques(Role::Follower, &follower_tau);
+            cell.set_torques(Role::Leader, &leader_tau);
+
+            let f = *controller.follower.state();
+            tap.try_send(TapMsg::Joints {
+                stamp_ns,
+                leader: JointSample::from_slices(
+                    &reference.angle[..ARM_DOF],
+                    &reference.velocity[..ARM_DOF],
+                    &reference.torque[..ARM_DOF],
+                ),
+                follower: JointSample::from_slices(
+                    &f.angle[..ARM_DOF],
+                    &f.velocity[..ARM_DOF],
+                    &f.torque[..ARM_DOF],
+                ),
+            });
+            if tick % ticks_per_frame == 0 {
+                for (k, cam) in cameras.iter().enumerate() {
+                    let mut rgb = vec![0u8; 3 * c.camera_width * c.camera_height];
+                    renderer.render(cell, cam, &mut rgb);
+                    tap.try_send(TapMsg::Image {
+                        stamp_ns,
+                        camera: k,
+                        width: c.camera_width as u32,
+                        height: c.camera_height as u32,
+                        rgb,
+                    });
+                }
+            }
+            cell.step();
+            stages.update(cell);
+            if tick % 100 == 0 {
+                tap.try_send(self.status(t));
+                progress(
+                    index,
+                    t,
+                    match self.mode {
+                        Mode::Autonomous => "autonomous",
+                        Mode::Hold => "hold",
+                    },
+                );
+            }
+            if stages.success() {
+                let since = *success_since.get_or_insert(t);
+                if t - since >= cfg.settle_s {
+                    break;
+                }
+            }
+        }
+        let end = cell.time_s();
+        tap.try_send(self.status(end));
+        (stages, end, late)
+    }
+}
