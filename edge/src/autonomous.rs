@@ -313,7 +313,10 @@ mod tests {
             steps: steps as u32,
             joint_names: s.joint_names(),
             angle: (0..steps)
-                .flat_map(|_| s.joints().map(|j| 0.5 * (j.lower_rad + j.upper_rad) + value))
+                .flat_map(|_| {
+                    s.joints()
+                        .map(|j| 0.5 * (j.lower_rad + j.upper_rad) + value)
+                })
                 .collect(),
             velocity: vec![0.0; steps * dof],
             torque: vec![0.01; steps * dof],
