@@ -256,7 +256,7 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
         .position(|s| s.mode == "hold" && s.reason.contains("brain gone"))
         .unwrap_or_else(|| panic!("no brain-gone hold in {status:#?}"));
     let t_gone = status[gone].header.stamp.as_secs_f64();
-    assert!(t_gone >= 1.0 && t_gone < 1.6, "hold at {t_gone}");
+    assert!((1.0..1.6).contains(&t_gone), "hold at {t_gone}");
     assert!(
         status[gone..].iter().any(|s| s.mode == "autonomous"),
         "never resumed after the brain came back"
@@ -276,6 +276,36 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
         status[gone].reason.contains("ms after the token was lost"),
         "{}",
         status[gone].reason
+    );
+
+    // The dashboards show the chunks and the watchdog of an autonomous run: replay it and
+    // count the rows.
+    let rrd = out.join("run.rrd");
+    let o = Command::new(bin("bilat-dashboards", "bilat-dash"))
+        .arg("replay")
+        .arg(&file)
+        .arg("--save")
+        .arg(&rrd)
+        .output()
+        .expect("bilat-dash replay");
+    assert!(o.status.success(), "{}", text(&o));
+    let o = Command::new(bin("bilat-dashboards", "bilat-dash"))
+        .args(["summary", "--json"])
+        .arg(&rrd)
+        .output()
+        .expect("bilat-dash summary");
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).expect("summary json");
+    let rows = |e: &str| j["entities"][e]["rows"].as_u64().unwrap_or(0);
+    assert_eq!(
+        rows(&format!("robots/{robot}/brain/chunks")),
+        chunks.len() as u64,
+        "{}",
+        j["entities"]
+    );
+    assert_eq!(
+        rows(&format!("robots/{robot}/status/mode")),
+        status.len() as u64
     );
     std::fs::remove_dir_all(&out).ok();
 }
