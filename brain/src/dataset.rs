@@ -576,19 +576,23 @@ impl Dataset {
 /// Frame `t` of an episode as `cameras × 3 × H × W` f32 in [0, 1].
 pub fn images_chw(e: &Episode, t: usize) -> Vec<f32> {
     let frame = &e.frames[t.min(e.frames.len() - 1)];
-    let (h, w) = (e.height, e.width);
-    let mut out = vec![0.0; e.cameras.len() * 3 * h * w];
-    for c in 0..e.cameras.len() {
-        for y in 0..h {
-            for x in 0..w {
-                let src = ((c * h + y) * w + x) * 3;
-                for ch in 0..3 {
-                    out[((c * 3 + ch) * h + y) * w + x] = f32::from(frame[src + ch]) / 255.0;
-                }
-            }
-        }
+    let plane = 3 * e.height * e.width;
+    let mut out = vec![0.0; e.cameras.len() * plane];
+    for (rgb, chw) in frame.chunks_exact(plane).zip(out.chunks_exact_mut(plane)) {
+        rgb8_to_chw(rgb, chw);
     }
     out
+}
+
+/// One rgb8 image (`H × W × 3` bytes, row-major) into `3 × H × W` f32 in [0, 1]; `out` has
+/// the same length as `rgb`.
+pub fn rgb8_to_chw(rgb: &[u8], out: &mut [f32]) {
+    let plane = rgb.len() / 3;
+    for (p, px) in rgb.chunks_exact(3).enumerate() {
+        for ch in 0..3 {
+            out[ch * plane + p] = f32::from(px[ch]) / 255.0;
+        }
+    }
 }
 
 fn normalization(episodes: &[Arc<Episode>], train: &[Sequence], floor: f32) -> Normalization {

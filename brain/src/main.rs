@@ -418,16 +418,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let device = candle_core::Device::Cpu;
             let policy = checkpoint::load(&model, &device)?;
             let meta = &policy.meta;
-            let kind = EncoderKind::from_identity_name(&meta.encoder.name).with_context(|| {
-                format!("unknown encoder {} in the checkpoint", meta.encoder.name)
-            })?;
-            let mut ecfg = EncoderConfig::new(kind);
-            ecfg.model_dir = encoder_dir;
-            ecfg.prompt_template
-                .clone_from(&meta.encoder.prompt_template);
-            let enc = text::load(&ecfg)?;
-            meta.check_encoder(enc.identity())?;
-            let mut cache = EmbeddingCache::new(enc);
+            let mut cache = bilat_brain::serve::encoder_for(meta, encoder_dir)?;
             let ds_cfg = DatasetConfig {
                 val_fraction: 0.0,
                 ..meta.dataset.clone()

@@ -307,13 +307,8 @@ impl ObservationCheck {
                     3 * w * h
                 ));
             }
-            let plane = h * w;
-            let out = &mut images[c * 3 * plane..(c + 1) * 3 * plane];
-            for (p, px) in img.data.chunks_exact(3).enumerate() {
-                for ch in 0..3 {
-                    out[ch * plane + p] = f32::from(px[ch]) / 255.0;
-                }
-            }
+            let plane = 3 * h * w;
+            crate::dataset::rgb8_to_chw(&img.data, &mut images[c * plane..(c + 1) * plane]);
         }
         Ok((state, images))
     }

@@ -235,32 +235,7 @@ pub fn run_episode(
     let tap = recorder.tap();
     let wall = Instant::now();
 
-    let mut meta = EpisodeMeta {
-        schema_version: SCHEMA_VERSION.to_owned(),
-        task: cfg.task.name().to_owned(),
-        robot_model: spec.model.clone(),
-        robot_id: cfg.robot_id.as_str().to_owned(),
-        instruction: cfg.instruction.clone(),
-        mode: "teleop".to_owned(),
-        seed,
-        finished: false,
-        joint_rate_hz: 1.0 / cfg.controller.period_s,
-        camera_rate_hz: cfg.camera_rate_hz,
-        camera_names: cameras.iter().map(|c| c.name.clone()).collect(),
-        camera_width: cfg.camera_width as u32,
-        camera_height: cfg.camera_height as u32,
-        robot_spec_json: serde_json::to_string(&spec)
-            .map_err(|e| EdgeError::Config(e.to_string()))?,
-        controller_config_json: serde_json::to_string(&cfg.controller)
-            .map_err(|e| EdgeError::Config(e.to_string()))?,
-        stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
-        stage_reached: vec![false; 3],
-        stage_time_s: vec![f64::NAN; 3],
-        success: false,
-        duration_s: 0.0,
-        grasp_start_s: f64::NAN,
-        grasp_end_s: f64::NAN,
-    };
+    let mut meta = start_meta(cfg, &spec, &cameras, "teleop", seed)?;
     tap.send(TapMsg::Meta {
         stamp_ns: 0,
         meta: Box::new(meta.clone()),
@@ -348,18 +323,7 @@ pub fn run_episode(
         }
     }
     let duration_s = cell.time_s();
-    for k in 0..3 {
-        meta.stage_reached[k] = stages.reached_s[k].is_some();
-        meta.stage_time_s[k] = stages.reached_s[k].unwrap_or(f64::NAN);
-    }
-    meta.success = stages.success();
-    meta.finished = true;
-    meta.duration_s = duration_s;
-    let grasp_end = stages
-        .grasp_end_s
-        .or(stages.grasp_start_s.map(|_| duration_s));
-    meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
-    meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
+    let grasp_end = finish_meta(&mut meta, &stages, duration_s);
     tap.send(TapMsg::Meta {
         stamp_ns: (duration_s * 1e9) as u64,
         meta: Box::new(meta),
@@ -376,6 +340,63 @@ pub fn run_episode(
         fidelity: fid.finish(),
         recording,
     })
+}
+
+/// The metadata written at the start of an episode (teleop or autonomous); the outcome fields
+/// are filled by [`finish_meta`].
+pub fn start_meta(
+    cfg: &CollectConfig,
+    spec: &bilat_schemas::robot::RobotSpec,
+    cameras: &[bilat_sim::camera::Camera],
+    mode: &str,
+    seed: u64,
+) -> Result<EpisodeMeta, EdgeError> {
+    Ok(EpisodeMeta {
+        schema_version: SCHEMA_VERSION.to_owned(),
+        task: cfg.task.name().to_owned(),
+        robot_model: spec.model.clone(),
+        robot_id: cfg.robot_id.as_str().to_owned(),
+        instruction: cfg.instruction.clone(),
+        mode: mode.to_owned(),
+        seed,
+        finished: false,
+        joint_rate_hz: 1.0 / cfg.controller.period_s,
+        camera_rate_hz: cfg.camera_rate_hz,
+        camera_names: cameras.iter().map(|c| c.name.clone()).collect(),
+        camera_width: cfg.camera_width as u32,
+        camera_height: cfg.camera_height as u32,
+        robot_spec_json: to_json(spec)?,
+        controller_config_json: to_json(&cfg.controller)?,
+        stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
+        stage_reached: vec![false; 3],
+        stage_time_s: vec![f64::NAN; 3],
+        success: false,
+        duration_s: 0.0,
+        grasp_start_s: f64::NAN,
+        grasp_end_s: f64::NAN,
+    })
+}
+
+/// Fills the outcome of an episode into its metadata (`finished = true`); returns the end of
+/// the grasp window (the episode's end when the grip was never released).
+pub fn finish_meta(meta: &mut EpisodeMeta, stages: &CupStages, duration_s: f64) -> Option<f64> {
+    for k in 0..3 {
+        meta.stage_reached[k] = stages.reached_s[k].is_some();
+        meta.stage_time_s[k] = stages.reached_s[k].unwrap_or(f64::NAN);
+    }
+    meta.success = stages.success();
+    meta.finished = true;
+    meta.duration_s = duration_s;
+    let grasp_end = stages
+        .grasp_end_s
+        .or(stages.grasp_start_s.map(|_| duration_s));
+    meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
+    meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
+    grasp_end
+}
+
+fn to_json<T: serde::Serialize>(v: &T) -> Result<String, EdgeError> {
+    serde_json::to_string(v).map_err(|e| EdgeError::Config(e.to_string()))
 }
 
 /// Identified holding torques for joints 1–4 (Joint5 has none) [N·m].

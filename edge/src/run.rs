@@ -10,19 +10,18 @@ use std::sync::mpsc::{Receiver, sync_channel};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
-use bilat_schemas::SCHEMA_VERSION;
 use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
-use bilat_schemas::msg::{EdgeStatus, EpisodeMeta, Header, Time};
+use bilat_schemas::msg::{EdgeStatus, Header, Time};
 use bilat_schemas::robot::RobotSpec;
 use bilat_sim::camera::{Renderer, cup_cell_cameras};
 use bilat_sim::omx;
-use bilat_sim::stages::{CupStages, STAGE_NAMES};
+use bilat_sim::stages::CupStages;
 use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
 use zenoh::Wait as _;
 
 use crate::EdgeError;
 use crate::autonomous::{Blend, Blender, Chunk, check_chunk};
-use crate::collect::{CollectConfig, gravity};
+use crate::collect::{CollectConfig, finish_meta, gravity, start_meta};
 use crate::controller::{BilateralController, Reference};
 use crate::recorder::{
     JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg, wall_clock_ns,
@@ -294,32 +293,7 @@ pub fn run_trial(
             .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
     };
 
-    let mut meta = EpisodeMeta {
-        schema_version: SCHEMA_VERSION.to_owned(),
-        task: cell_cfg.task.name().to_owned(),
-        robot_model: spec.model.clone(),
-        robot_id: robot.as_str().to_owned(),
-        instruction: cell_cfg.instruction.clone(),
-        mode: "autonomous".to_owned(),
-        seed,
-        finished: false,
-        joint_rate_hz: 1.0 / cell_cfg.controller.period_s,
-        camera_rate_hz: cell_cfg.camera_rate_hz,
-        camera_names: cameras.iter().map(|c| c.name.clone()).collect(),
-        camera_width: cell_cfg.camera_width as u32,
-        camera_height: cell_cfg.camera_height as u32,
-        robot_spec_json: serde_json::to_string(&spec)
-            .map_err(|e| EdgeError::Config(e.to_string()))?,
-        controller_config_json: serde_json::to_string(&cell_cfg.controller)
-            .map_err(|e| EdgeError::Config(e.to_string()))?,
-        stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
-        stage_reached: vec![false; 3],
-        stage_time_s: vec![f64::NAN; 3],
-        success: false,
-        duration_s: 0.0,
-        grasp_start_s: f64::NAN,
-        grasp_end_s: f64::NAN,
-    };
+    let mut meta = start_meta(cell_cfg, &spec, &cameras, "autonomous", seed)?;
     tap.send(TapMsg::Meta {
         stamp_ns: 0,
         meta: Box::new(meta.clone()),
@@ -358,18 +332,7 @@ pub fn run_trial(
     drop(sub);
     let (stages, duration_s, late_ticks) = r;
 
-    for k in 0..3 {
-        meta.stage_reached[k] = stages.reached_s[k].is_some();
-        meta.stage_time_s[k] = stages.reached_s[k].unwrap_or(f64::NAN);
-    }
-    meta.success = stages.success();
-    meta.finished = true;
-    meta.duration_s = duration_s;
-    let grasp_end = stages
-        .grasp_end_s
-        .or(stages.grasp_start_s.map(|_| duration_s));
-    meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
-    meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
+    let grasp_end = finish_meta(&mut meta, &stages, duration_s);
     tap.send(TapMsg::Meta {
         stamp_ns: (duration_s * 1e9) as u64,
         meta: Box::new(meta),

@@ -17,7 +17,7 @@ use bilat_schemas::msg::{ActionChunk, EdgeStatus, Header, JointState, Observatio
 use zenoh::Wait as _;
 
 mod common;
-use common::{bin, text, tmp};
+use common::{bin, listening_session, text, tmp};
 
 /// A chunk that holds the observed follower pose for 20 steps.
 fn hold_chunk(obs: &Observation, robot: &str) -> ActionChunk {
@@ -58,17 +58,7 @@ fn read_all(path: &Path) -> Vec<(String, u64, Vec<u8>)> {
 #[test]
 fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
     let robot = "wd-1";
-    let port = 21_000 + (std::process::id() % 20_000) as u16;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut config = zenoh::Config::default();
-    config.insert_json5("mode", "\"peer\"").expect("mode");
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .expect("scouting");
-    config
-        .insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .expect("listen");
-    let session = zenoh::open(config).wait().expect("zenoh session");
+    let (session, endpoint) = listening_session(21_000);
     let observations = session
         .declare_subscriber(Stream::Observation.any_robot())
         .wait()

@@ -17,7 +17,7 @@ use bilat_schemas::cdr::decode;
 use bilat_schemas::msg::{EpisodeMeta, JointState};
 
 mod common;
-use common::{text, tmp};
+use common::{listening_session, text, tmp};
 
 fn bin(name: &str) -> PathBuf {
     common::bin("bilat-edge", name)
@@ -198,17 +198,7 @@ fn six_demonstrations_stack_the_cup_with_the_paper_grip_and_open_in_external_rea
 #[test]
 fn collect_publishes_the_live_streams_on_zenoh() {
     use zenoh::Wait as _;
-    let port = 20_000 + (std::process::id() % 20_000) as u16;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut config = zenoh::Config::default();
-    config.insert_json5("mode", "\"peer\"").expect("mode");
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .expect("scouting");
-    config
-        .insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
-        .expect("listen");
-    let session = zenoh::open(config).wait().expect("zenoh session");
+    let (session, endpoint) = listening_session(20_000);
     let sub = session
         .declare_subscriber("bilat/zen-1/follower/joint_state")
         .wait()

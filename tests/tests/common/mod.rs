@@ -33,3 +33,21 @@ pub fn text(o: &Output) -> String {
         String::from_utf8_lossy(&o.stderr)
     )
 }
+
+/// A Zenoh peer listening on a loopback port derived from `port_base` and the process id (so
+/// concurrent test binaries do not collide), multicast scouting off. Returns the session and
+/// the endpoint for the binaries' `--connect`.
+pub fn listening_session(port_base: u16) -> (zenoh::Session, String) {
+    use zenoh::Wait as _;
+    let port = port_base + (std::process::id() % 20_000) as u16;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut config = zenoh::Config::default();
+    config.insert_json5("mode", "\"peer\"").expect("mode");
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .expect("scouting");
+    config
+        .insert_json5("listen/endpoints", &format!("[\"{endpoint}\"]"))
+        .expect("listen");
+    (zenoh::open(config).wait().expect("zenoh session"), endpoint)
+}
