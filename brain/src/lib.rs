@@ -12,6 +12,7 @@ pub mod act;
 pub mod bench;
 pub mod checkpoint;
 pub mod dataset;
+pub mod evaluate;
 pub mod serve;
 pub mod text;
 pub mod train;
