@@ -32,4 +32,11 @@ pub enum BrainError {
     /// A checkpoint is missing, damaged, or does not match what it is loaded for.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// A child process (`bilat-edge`, `bilat-brain serve`, `bilat-dash`) could not be started
+    /// or failed; the text names it and quotes its log.
+    #[error("{0}")]
+    Process(String),
+    /// Stopped by Ctrl-C.
+    #[error("interrupted (Ctrl-C); child processes were stopped")]
+    Interrupted,
 }

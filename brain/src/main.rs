@@ -15,6 +15,8 @@ use bilat_schemas::net::{DEFAULT_ENDPOINT, NetArgs, open_session};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
+mod cli_eval;
+
 /// Bi-LAT brain: datasets with DABI from bilat-edge recordings, a language-conditioned ACT
 /// policy (candle, CPU), text encoders, training and offline evaluation.
 #[derive(Parser, Debug)]
@@ -60,6 +62,15 @@ impl EncoderArgs {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    // --- closed-loop evaluation and the demo (cli_eval.rs) ---
+    /// Closed-loop evaluation (the paper's Table I): for each model, `serve` + one `bilat-edge
+    /// run` per instruction on a private loopback endpoint, N trials with fresh seeds; success
+    /// by stage, grasp-force accuracy against the demonstrations, histogram PNGs, report.json.
+    Evaluate(cli_eval::EvaluateArgs),
+    /// The whole pipeline in one command: collect soft and strong demonstrations, train Bi-ACT
+    /// and Bi-LAT, evaluate in closed loop, print Table I, save a Rerun recording of a trial.
+    Demo(cli_eval::DemoArgs),
+    // --- end of closed-loop evaluation and the demo ---
     /// Train a policy from recordings (folders of .mcap or files).
     Train {
         /// Recordings: folders or .mcap files (repeatable).
@@ -218,6 +229,10 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        // --- closed-loop evaluation and the demo (cli_eval.rs) ---
+        Command::Evaluate(args) => cli_eval::evaluate(args),
+        Command::Demo(args) => cli_eval::demo(args),
+        // --- end of closed-loop evaluation and the demo ---
         Command::Train {
             data,
             encoder,

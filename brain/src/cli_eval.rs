@@ -1,0 +1,187 @@
+//! (binary) Arguments and entry points of `bilat-brain evaluate` and `bilat-brain demo`; the
+//! work is in the library (`bilat_brain::closed_loop`, `bilat_brain::demo`).
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use anyhow::Context as _;
+use bilat_brain::closed_loop::{self, EvalConfig};
+use bilat_brain::demo::{self, DEMO_TRAIN_STEPS, DemoConfig};
+use bilat_brain::text::EncoderKind;
+
+/// `bilat-brain evaluate`.
+#[derive(clap::Args, Debug)]
+pub struct EvaluateArgs {
+    /// Task run by `bilat-edge run`.
+    #[arg(long, default_value = "cup-stacking", value_parser = ["cup-stacking"])]
+    task: String,
+    /// Checkpoint folders, comma-separated (each labelled by its encoder).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        required_unless_present = "encoders",
+        conflicts_with = "encoders"
+    )]
+    models: Vec<PathBuf>,
+    /// Encoders, comma-separated: evaluates `<models-root>/<encoder>` for each.
+    #[arg(long, value_enum, value_delimiter = ',', requires = "models_root")]
+    encoders: Vec<EncoderKind>,
+    /// Folder holding one checkpoint folder per encoder (with --encoders).
+    #[arg(long)]
+    models_root: Option<PathBuf>,
+    /// The demonstrations (folder of .mcap): the training distributions to compare with.
+    #[arg(long)]
+    train_data: PathBuf,
+    /// Instructions, comma-separated (default: every instruction of the training data).
+    #[arg(long, value_delimiter = ',')]
+    instructions: Vec<String>,
+    /// Trials per instruction and model.
+    #[arg(long, default_value_t = 5)]
+    trials: usize,
+    /// First trial seed: instruction i runs seeds seed + i·trials …; must not be a
+    /// demonstration's seed.
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Output folder: report.json, <encoder>/runs/*.mcap, <encoder>/figures/*.png, logs.
+    #[arg(long, default_value = "eval-out")]
+    out: PathBuf,
+    /// Longest trial [s].
+    #[arg(long, default_value_t = 20.0)]
+    max_duration_s: f64,
+    /// Run one instruction's trials at a time (default: all instructions at once, batched).
+    #[arg(long)]
+    sequential: bool,
+    /// Run nothing: score the trials already in <out>/<encoder>/runs.
+    #[arg(long)]
+    rescore: bool,
+    /// Print the report as JSON on stdout instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `bilat-brain demo`.
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// Output folder (reused on a second run: complete steps are skipped).
+    #[arg(long, default_value = "demo-out")]
+    out: PathBuf,
+    /// Demonstrations per instruction.
+    #[arg(long, default_value_t = demo::DEMO_EPISODES)]
+    demos: usize,
+    /// Seed of the first demonstration (soft first, then strong, consecutive).
+    #[arg(long, default_value_t = 0)]
+    demo_seed: u64,
+    /// Training steps per model.
+    #[arg(long, default_value_t = DEMO_TRAIN_STEPS)]
+    train_steps: u64,
+    /// Extra argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta --train-arg=1.
+    #[arg(long, allow_hyphen_values = true)]
+    train_arg: Vec<String>,
+    /// Encoders to train, comma-separated (default: none, hashed and every encoder whose
+    /// weights are here).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    encoders: Vec<EncoderKind>,
+    /// Trials per instruction and model.
+    #[arg(long, default_value_t = 5)]
+    trials: usize,
+    /// First trial seed.
+    #[arg(long, default_value_t = 1000)]
+    seed: u64,
+    /// Longest trial [s].
+    #[arg(long, default_value_t = 20.0)]
+    max_duration_s: f64,
+    /// Run one instruction's trials at a time.
+    #[arg(long)]
+    sequential: bool,
+    /// Redo every step (collect, train) even when the output folder has them.
+    #[arg(long)]
+    fresh: bool,
+}
+
+/// Ctrl-C sets the flag; the library kills its children and returns.
+fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || {
+        eprintln!("\nstopping: killing child processes …");
+        s.store(true, Ordering::Relaxed);
+    })
+    .context("cannot install the Ctrl-C handler")?;
+    Ok(stop)
+}
+
+/// `bilat-brain evaluate`.
+pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
+    let models = match &a.models_root {
+        Some(root) if !a.encoders.is_empty() => closed_loop::models_under(root, &a.encoders),
+        _ => a.models,
+    };
+    let mut cfg = EvalConfig::new(models, a.train_data, a.out);
+    cfg.task = a.task;
+    cfg.instructions = a
+        .instructions
+        .into_iter()
+        .map(|s| s.trim().to_owned())
+        .collect();
+    cfg.trials = a.trials;
+    cfg.seed = a.seed;
+    cfg.max_duration_s = a.max_duration_s;
+    cfg.sequential = a.sequential;
+    cfg.rescore = a.rescore;
+    let stop = stop_flag()?;
+    let report = closed_loop::run(&cfg, &stop)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{report}");
+        println!(
+            "report: {} ({:.0} s)",
+            cfg.out.join("report.json").display(),
+            report.wall_s
+        );
+    }
+    Ok(())
+}
+
+/// `bilat-brain demo`.
+pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
+    let cfg = DemoConfig {
+        out: a.out,
+        demos: a.demos,
+        demo_seed: a.demo_seed,
+        train_steps: a.train_steps,
+        train_args: a.train_arg,
+        encoders: a.encoders,
+        trials: a.trials,
+        seed: a.seed,
+        max_duration_s: a.max_duration_s,
+        sequential: a.sequential,
+        fresh: a.fresh,
+    };
+    let stop = stop_flag()?;
+    let o = demo::run(&cfg, &stop)?;
+    println!();
+    print!("{}", o.report);
+    println!();
+    println!("demonstrations: {}", cfg.out.join("demos").display());
+    println!("models:         {}", cfg.out.join("models").display());
+    println!(
+        "evaluation:     {} (trial MCAPs under {}/<encoder>/runs)",
+        cfg.out.join("eval").join("report.json").display(),
+        cfg.out.join("eval").display()
+    );
+    match &o.rrd {
+        Some(r) => println!(
+            "rerun:          {}  (open with `rerun {}`)",
+            r.display(),
+            r.display()
+        ),
+        None => println!("rerun:          – (see the notes)"),
+    }
+    for n in &o.notes {
+        println!("note: {n}");
+    }
+    println!("total {:.0} s", o.wall_s);
+    Ok(())
+}

@@ -1,0 +1,430 @@
+//! `bilat-brain demo`: the whole pipeline in one command — collect soft and strong
+//! demonstrations (`bilat-edge collect`), train Bi-ACT (`--encoder none`) and Bi-LAT (the
+//! embedded `hashed` encoder, plus every encoder whose weights are present here) with
+//! `bilat-brain train`, evaluate them in closed loop ([`crate::closed_loop`]), print Table I and
+//! save a Rerun recording of one trial (`bilat-dash replay --save`).
+//!
+//! ```text
+//! <out>/demos/*.mcap              the demonstrations
+//! <out>/models/<encoder>/         checkpoints (+ demo-train.txt: the command that made it)
+//! <out>/eval/                     report.json, <encoder>/runs/*.mcap, figures, logs
+//! <out>/replay.rrd                one trial in Rerun (`rerun <out>/replay.rrd`)
+//! <out>/logs/                     replay log
+//! ```
+//!
+//! Run again with the same `--out`, it reuses what is complete: demonstrations whose seeds are
+//! all there, and checkpoints made by the same training command; `--fresh` redoes everything.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+use crate::BrainError;
+use crate::closed_loop::{self, EvalConfig, Report};
+use crate::evaluate;
+use crate::procs::{self, Proc, create_dir};
+use crate::text::{self, EncoderKind};
+
+/// Training steps of every demo model (`--train-steps` overrides).
+pub const DEMO_TRAIN_STEPS: u64 = 3000;
+/// Demonstrations per instruction.
+pub const DEMO_EPISODES: usize = 3;
+/// The soft instruction.
+pub const SOFT: &str = "softly grasp the cup";
+/// The strong instruction.
+pub const STRONG: &str = "strongly grasp the cup";
+
+/// Settings of the demo.
+#[derive(Debug, Clone)]
+pub struct DemoConfig {
+    /// Output folder. Default `demo-out`.
+    pub out: PathBuf,
+    /// Demonstrations per instruction. Default [`DEMO_EPISODES`].
+    pub demos: usize,
+    /// Seed of the first soft demonstration; the strong ones follow. Default 0.
+    pub demo_seed: u64,
+    /// Training steps per model. Default [`DEMO_TRAIN_STEPS`].
+    pub train_steps: u64,
+    /// Extra arguments for every `bilat-brain train` (e.g. `--beta 1`).
+    pub train_args: Vec<String>,
+    /// Encoders to train; empty = `none`, `hashed` and every encoder whose files are here.
+    pub encoders: Vec<EncoderKind>,
+    /// Trials per instruction and model. Default 5.
+    pub trials: usize,
+    /// First trial seed. Default 1000.
+    pub seed: u64,
+    /// Longest trial [s]. Default 20.
+    pub max_duration_s: f64,
+    /// One edge at a time in the evaluation.
+    pub sequential: bool,
+    /// Redo everything instead of reusing complete steps.
+    pub fresh: bool,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("demo-out"),
+            demos: DEMO_EPISODES,
+            demo_seed: 0,
+            train_steps: DEMO_TRAIN_STEPS,
+            train_args: Vec::new(),
+            encoders: Vec::new(),
+            trials: 5,
+            seed: 1000,
+            max_duration_s: 20.0,
+            sequential: false,
+            fresh: false,
+        }
+    }
+}
+
+/// What the demo produced.
+#[derive(Debug, Clone)]
+pub struct DemoOutcome {
+    /// The evaluation.
+    pub report: Report,
+    /// The Rerun recording of one trial, if `bilat-dash` could write it.
+    pub rrd: Option<PathBuf>,
+    /// Skipped encoders, missing tools, reused steps.
+    pub notes: Vec<String>,
+    /// Wall time [s].
+    pub wall_s: f64,
+}
+
+/// Stage announcements with the elapsed time, on stderr.
+struct Clock {
+    start: Instant,
+    stages: usize,
+}
+
+impl Clock {
+    fn stage(&self, k: usize, what: &str) {
+        eprintln!(
+            "\n[{}] ({k}/{}) {what}",
+            elapsed(self.start.elapsed()),
+            self.stages
+        );
+    }
+
+    fn note(&self, what: &str) {
+        eprintln!("[{}]       {what}", elapsed(self.start.elapsed()));
+    }
+}
+
+fn elapsed(d: Duration) -> String {
+    let s = d.as_secs();
+    format!("{:02}:{:02}:{:02}", s / 3600, (s / 60) % 60, s % 60)
+}
+
+/// The encoders the demo trains by default: `none`, `hashed`, then every kind whose files are
+/// present; and a note naming the absent ones.
+pub fn default_encoders() -> (Vec<EncoderKind>, Option<String>) {
+    let mut kinds = vec![EncoderKind::None, EncoderKind::Hashed];
+    let mut absent = Vec::new();
+    for a in text::available() {
+        if a.kind.needs_files() {
+            if a.found.is_some() {
+                kinds.push(a.kind);
+            } else {
+                absent.push(a.kind.name());
+            }
+        }
+    }
+    let note = (!absent.is_empty()).then(|| {
+        format!(
+            "skipping encoders without weights here: {} (`bilat-brain encoders` says where they \
+             are looked for)",
+            absent.join(", ")
+        )
+    });
+    (kinds, note)
+}
+
+/// When launched by `cargo run` and a sibling binary is missing, builds the workspace's other
+/// binaries with the same cargo and profile (so the README's one command works on a fresh
+/// checkout). Does nothing otherwise.
+fn build_siblings_if_missing(clock: &Clock, stop: &AtomicBool) -> Result<(), BrainError> {
+    let missing: Vec<&str> = ["bilat-edge", "bilat-dash"]
+        .into_iter()
+        .filter(|n| procs::optional_sibling(n).is_none())
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let Some(cargo) = std::env::var_os("CARGO") else {
+        return Ok(()); // not under cargo: the evaluation names what is missing
+    };
+    let exe = procs::this_exe()?;
+    let profile = exe
+        .parent()
+        .and_then(Path::file_name)
+        .map(|p| p.to_string_lossy().into_owned());
+    let mut cmd = Command::new(cargo);
+    cmd.args(["build", "-p", "bilat-edge", "-p", "bilat-dashboards"]);
+    match profile.as_deref() {
+        Some("release") => {
+            cmd.arg("--release");
+        }
+        Some("debug") => {}
+        _ => return Ok(()),
+    }
+    clock.note(&format!(
+        "{} not built yet: {}",
+        missing.join(" and "),
+        procs::command_text(&cmd)
+    ));
+    let mut p = Proc::spawn_inherited("cargo build", &mut cmd)?;
+    p.wait(stop, Duration::from_hours(1))
+}
+
+/// Runs the demo.
+pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainError> {
+    if cfg.demos == 0 {
+        return Err(BrainError::Config("--demos must be at least 1".into()));
+    }
+    if cfg.train_steps == 0 {
+        return Err(BrainError::Config(
+            "--train-steps must be at least 1".into(),
+        ));
+    }
+    let clock = Clock {
+        start: Instant::now(),
+        stages: 4,
+    };
+    let mut notes = Vec::new();
+    build_siblings_if_missing(&clock, stop)?;
+    let edge = procs::sibling("bilat-edge")?;
+    let out = &cfg.out;
+    let demos = out.join("demos");
+    let models_root = out.join("models");
+    let logs = out.join("logs");
+    for d in [&demos, &models_root, &logs] {
+        create_dir(d)?;
+    }
+
+    // 1. Demonstrations.
+    clock.stage(
+        1,
+        &format!(
+            "collecting {n} × {SOFT:?} and {n} × {STRONG:?} demonstrations (bilat-edge collect) \
+             into {}",
+            demos.display(),
+            n = cfg.demos
+        ),
+    );
+    let existing = evaluate::read_folder(&demos)
+        .map(|f| f.records)
+        .unwrap_or_default();
+    for (k, instruction) in [SOFT, STRONG].into_iter().enumerate() {
+        let first = cfg.demo_seed + (k * cfg.demos) as u64;
+        let seeds = first..first + cfg.demos as u64;
+        let have = seeds
+            .clone()
+            .filter(|s| {
+                existing
+                    .iter()
+                    .any(|r| r.instruction == instruction && r.seed == *s && r.mode == "teleop")
+            })
+            .count();
+        if !cfg.fresh && have == cfg.demos {
+            let n = format!(
+                "reusing the {} {instruction:?} demonstrations in {} (--fresh to redo)",
+                cfg.demos,
+                demos.display()
+            );
+            clock.note(&n);
+            notes.push(n);
+            continue;
+        }
+        let mut cmd = Command::new(&edge);
+        cmd.arg("collect")
+            .args(["--task", "cup-stacking"])
+            .args(["--instruction", instruction])
+            .args(["--episodes", &cfg.demos.to_string()])
+            .args(["--seed", &first.to_string()])
+            .arg("--out")
+            .arg(&demos)
+            .args(["--no-zenoh", "--force"]);
+        clock.note(&procs::command_text(&cmd));
+        Proc::spawn_inherited("bilat-edge collect", &mut cmd)?
+            .wait(stop, Duration::from_secs(600 + 120 * cfg.demos as u64))?;
+    }
+
+    // 2. Training.
+    let encoders = if cfg.encoders.is_empty() {
+        let (kinds, note) = default_encoders();
+        if let Some(n) = note {
+            clock.note(&n);
+            notes.push(n);
+        }
+        kinds
+    } else {
+        cfg.encoders.clone()
+    };
+    clock.stage(
+        2,
+        &format!(
+            "training {} model(s) for {} steps each (bilat-brain train): {}",
+            encoders.len(),
+            cfg.train_steps,
+            encoders
+                .iter()
+                .map(|k| match k {
+                    EncoderKind::None => "none (Bi-ACT)".to_owned(),
+                    other => format!("{other} (Bi-LAT)"),
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    );
+    let this = procs::this_exe()?;
+    for (k, enc) in encoders.iter().enumerate() {
+        let dir = models_root.join(enc.name());
+        let mut cmd = Command::new(&this);
+        cmd.arg("train")
+            .arg("--data")
+            .arg(&demos)
+            .args(["--encoder", enc.name()])
+            .arg("--out")
+            .arg(&dir)
+            .args(["--steps", &cfg.train_steps.to_string()])
+            .args(&cfg.train_args);
+        // The command without the executable and --out: what makes the checkpoint.
+        let recipe = procs::command_text(&cmd)
+            .split_once(' ')
+            .map(|(_, rest)| rest.to_owned())
+            .unwrap_or_default();
+        let marker = dir.join("demo-train.txt");
+        let reusable = !cfg.fresh
+            && std::fs::read_to_string(&marker).is_ok_and(|m| m.trim() == recipe)
+            && crate::checkpoint::read_meta(&dir).is_ok();
+        if reusable {
+            let n = format!(
+                "reusing {} (trained by the same command; --fresh to redo)",
+                dir.display()
+            );
+            clock.note(&n);
+            notes.push(n);
+            continue;
+        }
+        std::fs::remove_file(&marker).ok();
+        clock.note(&format!(
+            "model {}/{}: {}",
+            k + 1,
+            encoders.len(),
+            procs::command_text(&cmd)
+        ));
+        Proc::spawn_inherited(&format!("bilat-brain train --encoder {enc}"), &mut cmd)?
+            .wait(stop, Duration::from_hours(24))?;
+        std::fs::write(&marker, format!("{recipe}\n")).map_err(|error| BrainError::Io {
+            path: marker.clone(),
+            error,
+        })?;
+    }
+
+    // 3. Closed-loop evaluation.
+    clock.stage(
+        3,
+        &format!(
+            "evaluating in closed loop: {} trial(s) per instruction and model (bilat-brain serve \
+             + bilat-edge run, real time)",
+            cfg.trials
+        ),
+    );
+    let mut eval = EvalConfig::new(
+        encoders
+            .iter()
+            .map(|k| models_root.join(k.name()))
+            .collect(),
+        demos.clone(),
+        out.join("eval"),
+    );
+    eval.instructions = vec![SOFT.to_owned(), STRONG.to_owned()];
+    eval.trials = cfg.trials;
+    eval.seed = cfg.seed;
+    eval.max_duration_s = cfg.max_duration_s;
+    eval.sequential = cfg.sequential;
+    let report = closed_loop::run(&eval, stop)?;
+
+    // 4. One trial in Rerun.
+    clock.stage(
+        4,
+        "saving one trial as a Rerun recording (bilat-dash replay)",
+    );
+    let rrd = match procs::optional_sibling("bilat-dash") {
+        None => {
+            let n = "no replay.rrd: bilat-dash not found next to bilat-brain; build it with \
+                     `cargo build --release`"
+                .to_owned();
+            clock.note(&n);
+            notes.push(n);
+            None
+        }
+        Some(dash) => match pick_trial(&report) {
+            None => {
+                notes.push("no replay.rrd: no trial recording to replay".into());
+                None
+            }
+            Some(file) => {
+                let rrd = out.join("replay.rrd");
+                let mut cmd = Command::new(dash);
+                cmd.arg("replay")
+                    .arg(&file)
+                    .arg("--save")
+                    .arg(&rrd)
+                    .arg("--train")
+                    .arg(&demos);
+                clock.note(&procs::command_text(&cmd));
+                let done = Proc::spawn_logged(
+                    "bilat-dash replay",
+                    &mut cmd,
+                    &logs.join("replay.log"),
+                    None,
+                )
+                .and_then(|mut p| p.wait(stop, Duration::from_mins(10)));
+                match done {
+                    Ok(()) => Some(rrd),
+                    Err(BrainError::Interrupted) => return Err(BrainError::Interrupted),
+                    Err(e) => {
+                        let n = format!("no replay.rrd: {e}");
+                        clock.note(&n);
+                        notes.push(n);
+                        None
+                    }
+                }
+            }
+        },
+    };
+    let wall_s = clock.start.elapsed().as_secs_f64();
+    clock.note(&format!("demo done in {}", elapsed(clock.start.elapsed())));
+    Ok(DemoOutcome {
+        report,
+        rrd,
+        notes,
+        wall_s,
+    })
+}
+
+/// The trial to replay: of the last Bi-LAT model (the last non-`none` one), a successful
+/// trial of the strong instruction if there is one, else any successful trial, else its first.
+fn pick_trial(report: &Report) -> Option<PathBuf> {
+    let model = report
+        .models
+        .iter()
+        .rev()
+        .find(|m| m.label != "none")
+        .or_else(|| report.models.last())?;
+    let records: Vec<evaluate::EpisodeRecord> = model
+        .run_files
+        .iter()
+        .filter_map(|f| evaluate::read_episode(f).ok())
+        .collect();
+    records
+        .iter()
+        .find(|r| r.stages.success && r.instruction == STRONG)
+        .or_else(|| records.iter().find(|r| r.stages.success))
+        .map(|r| r.path.clone())
+        .or_else(|| model.run_files.first().cloned())
+}
