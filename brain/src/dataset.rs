@@ -491,7 +491,8 @@ impl Dataset {
         self.len(val) == 0
     }
 
-    fn split(&self, val: bool) -> &[Sequence] {
+    /// The sequences of a split.
+    pub fn split(&self, val: bool) -> &[Sequence] {
         if val { &self.val } else { &self.train }
     }
 

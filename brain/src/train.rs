@@ -102,6 +102,86 @@ pub struct TrainReport {
     pub interrupted: bool,
 }
 
+/// Writes a CSV trace of a policy along every episode of a split (first DABI phase, every
+/// `every`-th frame): time, the recorded leader angles at that step and at the end of the
+/// chunk, the predicted ones (z = 0), and the recorded and predicted gripper torque at the end
+/// of the chunk. Returns the number of rows.
+pub fn trace(
+    model: &Act,
+    ds: &Dataset,
+    cache: &mut EmbeddingCache,
+    val: bool,
+    every: usize,
+    path: &Path,
+    device: &Device,
+) -> Result<usize, BrainError> {
+    use std::io::Write as _;
+    let io = |error: std::io::Error| BrainError::Io {
+        path: path.to_path_buf(),
+        error,
+    };
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+    let d = ds.state_dim();
+    let dof = ds.spec.dof();
+    let chunk = ds.config.chunk;
+    let names: Vec<String> = (0..dof).map(|j| format!("j{}", j + 1)).collect();
+    let mut header = vec!["file".to_string(), "instruction".into(), "t_s".into()];
+    for what in ["true0", "pred0", "trueK", "predK"] {
+        header.extend(names.iter().map(|n| format!("{what}_{n}")));
+    }
+    header.extend(["true_tauK_grip".into(), "pred_tauK_grip".into()]);
+    writeln!(out, "{}", header.join(",")).map_err(io)?;
+    let grippers = ds.spec.gripper_indices();
+    let g = grippers.first().copied().unwrap_or(dof - 1);
+    let mut rows = 0;
+    let seqs: Vec<_> = ds
+        .split(val)
+        .iter()
+        .filter(|s| s.phase == 0)
+        .cloned()
+        .collect();
+    for seq in &seqs {
+        let e = &ds.episodes[seq.episode];
+        let file = e
+            .path
+            .file_name()
+            .map_or_else(String::new, |f| f.to_string_lossy().into_owned());
+        let ts: Vec<usize> = (0..seq.len).step_by(every.max(1)).collect();
+        for part in ts.chunks(16) {
+            let samples: Vec<Sample> = part.iter().map(|&t| ds.sample_at(seq, t)).collect();
+            let batch = make_batch(ds, &samples, cache, device)?;
+            let pred = model
+                .predict(&batch.state, &batch.images, batch.language.as_ref())?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            for (k, (&t, s)) in part.iter().zip(&samples).enumerate() {
+                let row = |src: &[f32], i: usize| {
+                    let mut v = src[i * d..(i + 1) * d].to_vec();
+                    ds.norm.denormalize_action(&mut v);
+                    v
+                };
+                let p = &pred[k * chunk * d..(k + 1) * chunk * d];
+                let (t0, p0) = (row(&s.actions, 0), row(p, 0));
+                let (tk, pk) = (row(&s.actions, chunk - 1), row(p, chunk - 1));
+                let mut cells = vec![
+                    file.clone(),
+                    format!("{:?}", ds.instructions[seq.instruction]),
+                    format!("{:.3}", t as f64 * e.ticks_per_frame as f64 / 1000.0),
+                ];
+                for v in [&t0, &p0, &tk, &pk] {
+                    cells.extend(v[..dof].iter().map(|x| format!("{x:.4}")));
+                }
+                cells.push(format!("{:.4}", -tk[2 * dof + g]));
+                cells.push(format!("{:.4}", -pk[2 * dof + g]));
+                writeln!(out, "{}", cells.join(",")).map_err(io)?;
+                rows += 1;
+            }
+        }
+    }
+    out.flush().map_err(io)?;
+    Ok(rows)
+}
+
 /// Gripper-torque change within a chunk that marks a grip transition [N·m].
 pub const TRANSITION_THRESHOLD_NM: f32 = 0.01;
 

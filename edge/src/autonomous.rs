@@ -39,8 +39,12 @@ impl Default for Blend {
     }
 }
 
-/// Slack on the joint angle limits when checking a chunk [rad].
-pub const ANGLE_SLACK_RAD: f64 = 0.05;
+/// How far outside a joint's range a predicted angle may be and still be accepted,
+/// saturated to the range [rad]. A regression trained on demonstrations that reach a joint's
+/// limit overshoots it by a little (measured: up to 0.2 rad on joint4, whose demonstrations
+/// touch −1.79); the follower cannot go there anyway, so the reference is saturated. Farther
+/// out the chunk is rejected as wrong.
+pub const ANGLE_SATURATION_RAD: f64 = 0.3;
 /// Slack factor on the velocity limits when checking a chunk.
 pub const VELOCITY_SLACK: f64 = 1.5;
 /// Longest chunk accepted [actions].
@@ -111,15 +115,16 @@ impl Chunk {
 
 /// Decodes and checks a chunk payload for `robot`: it must name this robot, carry the spec's
 /// joints in order, be non-empty with a positive period, and every value must be finite and
-/// within the joint limits (angles with [`ANGLE_SLACK_RAD`], velocities ×[`VELOCITY_SLACK`],
-/// torques within the torque limit). Returns the reason otherwise.
+/// within the joint limits (angles up to [`ANGLE_SATURATION_RAD`] outside, which are saturated
+/// to the range; velocities ×[`VELOCITY_SLACK`]; torques within the torque limit). Returns the
+/// reason otherwise.
 pub fn check_chunk(
     bytes: &[u8],
     robot: &RobotId,
     spec: &RobotSpec,
     received_wall_ns: u64,
 ) -> Result<Chunk, String> {
-    let m: ActionChunk = cdr::decode(bytes).map_err(|e| format!("undecodable: {e}"))?;
+    let mut m: ActionChunk = cdr::decode(bytes).map_err(|e| format!("undecodable: {e}"))?;
     if m.header.frame_id != robot.as_str() {
         return Err(format!(
             "chunk for robot {:?}, this is {robot}",
@@ -168,7 +173,7 @@ pub fn check_chunk(
                 m.velocity[s * dof + k],
                 m.torque[s * dof + k],
             );
-            if a < j.lower_rad - ANGLE_SLACK_RAD || a > j.upper_rad + ANGLE_SLACK_RAD {
+            if a < j.lower_rad - ANGLE_SATURATION_RAD || a > j.upper_rad + ANGLE_SATURATION_RAD {
                 return Err(format!(
                     "{} angle {a:.3} rad at step {s} outside its limits [{:.3}, {:.3}]",
                     j.name, j.lower_rad, j.upper_rad
@@ -186,6 +191,7 @@ pub fn check_chunk(
                     j.name, j.max_torque_nm
                 ));
             }
+            m.angle[s * dof + k] = a.clamp(j.lower_rad, j.upper_rad);
         }
     }
     Ok(Chunk {
@@ -366,6 +372,25 @@ mod tests {
         assert!(check(&m).unwrap_err().contains("steps"));
         let err = check_chunk(b"garbage", &RobotId::new("cell-1").unwrap(), &spec(), 0);
         assert!(err.unwrap_err().contains("undecodable"));
+    }
+
+    #[test]
+    fn slight_overshoot_of_a_joint_limit_is_saturated_and_more_is_rejected() {
+        let s = spec();
+        let j4 = s.joints().nth(3).unwrap().clone();
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.angle[3] = j4.lower_rad - 0.2;
+        m.angle[5 + 3] = j4.upper_rad + 0.1;
+        let c = check(&m).unwrap();
+        assert_eq!(c.angle[3], j4.lower_rad);
+        assert_eq!(c.angle[5 + 3], j4.upper_rad);
+        assert_eq!(
+            c.angle[10 + 3],
+            m.angle[10 + 3],
+            "in-range values are untouched"
+        );
+        m.angle[3] = j4.lower_rad - ANGLE_SATURATION_RAD - 0.01;
+        assert!(check(&m).unwrap_err().contains("limits"));
     }
 
     #[test]

@@ -3,8 +3,8 @@
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
 #![allow(clippy::needless_pass_by_value)]
 
-use candle_core::{DType, Module, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+use candle_core::{DType, Tensor};
+use candle_nn::VarBuilder;
 
 use super::config::Backbone;
 use super::layers::GroupNorm;
@@ -16,6 +16,18 @@ const BN_EPS: f64 = 1e-5;
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// A 2-D convolution without bias, computed as im2col (strided slices of the padded input,
+/// stacked) times the `(C_out, C_in·k·k)` weight matrix: one GEMM forward, and a backward pass
+/// made only of GEMMs and slice copies. Measured faster than candle's `conv2d`, whose CPU
+/// backward runs a direct transposed convolution. The weight is `(C_out, C_in, k, k)` under
+/// `weight`, as torchvision stores it.
+#[derive(Debug, Clone)]
+struct Conv {
+    weight: Tensor,
+    stride: usize,
+    padding: usize,
+}
+
 fn conv(
     cin: usize,
     cout: usize,
@@ -23,13 +35,87 @@ fn conv(
     stride: usize,
     padding: usize,
     vb: VarBuilder,
-) -> candle_core::Result<Conv2d> {
-    let cfg = Conv2dConfig {
-        padding,
+) -> candle_core::Result<Conv> {
+    let weight = vb.get_with_hints(
+        (cout, cin, k, k),
+        "weight",
+        candle_nn::init::DEFAULT_KAIMING_NORMAL,
+    )?;
+    Ok(Conv {
+        weight,
         stride,
-        ..Conv2dConfig::default()
-    };
-    candle_nn::conv2d_no_bias(cin, cout, k, cfg, vb)
+        padding,
+    })
+}
+
+impl Conv {
+    /// Channels-first-batch-second layout: `(C_in, N, H, W)` → `(C_out, N, H_o, W_o)`
+    /// (contiguous), `H_o = (H + 2p − k) / s + 1`. In this layout the columns are
+    /// `(C_in·k·k, N·H_o·W_o)` and the product is one plain matrix multiplication whose
+    /// result needs no transpose.
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (cin, n, h, w) = x.dims4()?;
+        let (cout, wcin, k, _) = self.weight.dims4()?;
+        if wcin != cin {
+            return Err(candle_core::Error::Msg(format!(
+                "convolution takes {wcin} channels, got {cin}"
+            )));
+        }
+        let (s, p) = (self.stride, self.padding);
+        let ho = (h + 2 * p - k) / s + 1;
+        let wo = (w + 2 * p - k) / s + 1;
+        // Pad so that every window offset has `s·H_o` rows (and columns) to slice from,
+        // rounded up to a multiple of the stride so that the phases below are a reshape.
+        let hp = ((k - 1) + s * ho).max(h + 2 * p).next_multiple_of(s);
+        let wp = ((k - 1) + s * wo).max(w + 2 * p).next_multiple_of(s);
+        let mut xp = x.clone();
+        if hp > h {
+            xp = xp.pad_with_zeros(2, p, hp - h - p)?;
+        }
+        if wp > w {
+            xp = xp.pad_with_zeros(3, p, wp - w - p)?;
+        }
+        // Stride s: split the padded input once into its s×s phase planes (every s-th row
+        // and column from offset (a, b)); each window is then a plain slice of one plane.
+        let xp = xp.contiguous()?;
+        let mut phases: Vec<Option<Tensor>> = vec![None; s * s];
+        let mut phase = |a: usize, b: usize| -> candle_core::Result<Tensor> {
+            if s == 1 {
+                return Ok(xp.clone());
+            }
+            if let Some(t) = &phases[a * s + b] {
+                return Ok(t.clone());
+            }
+            let t = xp
+                .reshape((cin, n, hp / s, s, wp / s, s))?
+                .narrow(3, a, 1)?
+                .narrow(5, b, 1)?
+                .squeeze(5)?
+                .squeeze(3)?
+                .contiguous()?;
+            phases[a * s + b] = Some(t.clone());
+            Ok(t)
+        };
+        let mut windows = Vec::with_capacity(k * k);
+        for dy in 0..k {
+            for dx in 0..k {
+                windows.push(phase(dy % s, dx % s)?.narrow(2, dy / s, ho)?.narrow(
+                    3,
+                    dx / s,
+                    wo,
+                )?);
+            }
+        }
+        // (C_in, k·k, N, H_o, W_o): row index c·k·k + dy·k + dx, as the weight is laid out.
+        let cols = if windows.len() == 1 {
+            windows.remove(0).contiguous()?
+        } else {
+            Tensor::stack(&windows, 1)?
+        };
+        let cols = cols.reshape((cin * k * k, n * ho * wo))?;
+        let y = self.weight.reshape((cout, cin * k * k))?.matmul(&cols)?;
+        y.reshape((cout, n, ho, wo))
+    }
 }
 
 /// Batch norm in eval semantics: `running_mean` and `running_var` are constants (detached,
@@ -57,14 +143,15 @@ impl FrozenBatchNorm {
         })
     }
 
-    /// `(N, C, H, W) -> (N, C, H, W)`.
+    /// `(C, N, H, W) -> (C, N, H, W)` (channels first, so that the gradients of the
+    /// per-channel scale and shift are sums over the trailing dimensions: candle's fast path).
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let c = self.weight.dim(0)?;
         let inv_std = (self.running_var.clone() + BN_EPS)?.sqrt()?.recip()?;
         let scale = self.weight.mul(&inv_std)?;
         let shift = self.bias.sub(&self.running_mean.mul(&scale)?)?;
-        x.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?
-            .broadcast_add(&shift.reshape((1, c, 1, 1))?)
+        x.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?
+            .broadcast_add(&shift.reshape((c, 1, 1, 1))?)
     }
 }
 
@@ -96,11 +183,11 @@ impl Norm {
 /// (`downsample.0` conv, `downsample.1` norm) when the shape changes.
 #[derive(Debug, Clone)]
 struct BasicBlock {
-    conv1: Conv2d,
+    conv1: Conv,
     bn1: Norm,
-    conv2: Conv2d,
+    conv2: Conv,
     bn2: Norm,
-    downsample: Option<(Conv2d, Norm)>,
+    downsample: Option<(Conv, Norm)>,
 }
 
 impl BasicBlock {
@@ -183,7 +270,7 @@ pub(super) fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
 /// The image backbone: `(N, 3, H, W)` in `[0, 1]` → feature map `(N, F, h, w)`.
 #[derive(Debug, Clone)]
 pub struct ImageBackbone {
-    stem: Conv2d,
+    stem: Conv,
     stem_norm: Norm,
     max_pool: bool,
     blocks: Vec<BasicBlock>,
@@ -245,9 +332,11 @@ impl ImageBackbone {
     }
 
     /// `(N, 3, H, W)` f32 in `[0, 1]` → `(N, F, h, w)`; ImageNet normalisation is applied first.
+    /// Inside, feature maps are `(C, N, H, W)` (see [`Conv`]); the result is transposed back.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = x.to_dtype(DType::F32)?;
         let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let x = x.transpose(0, 1)?;
         let mut x = self.stem_norm.forward(&self.stem.forward(&x)?)?.relu()?;
         if self.max_pool {
             x = max_pool_3x3_s2(&x)?;
@@ -255,7 +344,7 @@ impl ImageBackbone {
         for b in &self.blocks {
             x = b.forward(&x)?;
         }
-        Ok(x)
+        x.transpose(0, 1)?.contiguous()
     }
 }
 
@@ -265,4 +354,38 @@ pub fn is_frozen(name: &str) -> bool {
     name.ends_with("running_mean")
         || name.ends_with("running_var")
         || name.ends_with("num_batches_tracked")
+}
+
+#[cfg(test)]
+mod conv_tests {
+    use candle_core::{Device, Tensor};
+    use candle_nn::{VarBuilder, VarMap};
+
+    use super::conv;
+
+    /// The im2col convolution equals candle's direct `conv2d` (same weight), for the kernel
+    /// sizes, strides and paddings the backbones use, on odd and even sides.
+    #[test]
+    fn im2col_conv_matches_candle_conv2d() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        for &(k, s, p, h, w) in &[
+            (3, 1, 1, 9, 8),
+            (3, 2, 1, 9, 8),
+            (3, 2, 1, 8, 8),
+            (1, 2, 0, 9, 7),
+            (1, 1, 0, 5, 5),
+            (7, 2, 3, 17, 12),
+        ] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
+            let c = conv(3, 4, k, s, p, vb.pp("c"))?;
+            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)?;
+            let ours = c.forward(&x.transpose(0, 1)?)?.transpose(0, 1)?;
+            let theirs = x.conv2d(&c.weight, p, s, 1, 1)?;
+            assert_eq!(ours.dims(), theirs.dims(), "k {k} s {s} p {p} {h}×{w}");
+            let diff = (ours - theirs)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(diff < 1e-4, "k {k} s {s} p {p} {h}×{w}: max diff {diff}");
+        }
+        Ok(())
+    }
 }

@@ -7,11 +7,93 @@
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
 #![allow(clippy::needless_pass_by_value)]
 
-use candle_core::{D, DType, Device, Module, Tensor};
-use candle_nn::{Linear, VarBuilder, ops};
+use candle_core::{D, DType, Device, Tensor};
+use candle_nn::{VarBuilder, ops};
 
 /// Layer-norm epsilon (PyTorch's default).
 const LN_EPS: f32 = 1e-5;
+
+/// `v` repeated as the `n` rows of an `(n, |v|)` matrix, computed as a column of ones times
+/// `v` as a row. Same values as `broadcast_as`, but the gradient of `v` is then a matrix
+/// product: candle's backward of a broadcast over *leading* dimensions takes its general
+/// strided-sum path (a division per element and dimension), measured as the largest cost of
+/// a CPU training step before this.
+pub fn repeat_rows(v: &Tensor, n: usize) -> candle_core::Result<Tensor> {
+    let ones = Tensor::ones((n, 1), v.dtype(), v.device())?;
+    ones.matmul(&v.reshape((1, v.elem_count()))?)
+}
+
+/// The shape of `v` without leading 1s, if it is a suffix of `x`'s shape: the number of
+/// times `v` repeats over `x`'s leading dimensions.
+fn leading_repeats(x: &Tensor, v: &Tensor) -> Option<usize> {
+    let vd: Vec<usize> = v.dims().iter().copied().skip_while(|&d| d == 1).collect();
+    let xd = x.dims();
+    (vd.len() <= xd.len() && xd[xd.len() - vd.len()..] == vd[..])
+        .then(|| xd[..xd.len() - vd.len()].iter().product())
+}
+
+/// `x + v` with `v` broadcast over `x`'s leading dimensions (see [`repeat_rows`]); any other
+/// broadcast falls back to `broadcast_add`.
+pub fn add_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    match leading_repeats(x, v) {
+        Some(1) => x.broadcast_add(v),
+        Some(n) => x + repeat_rows(v, n)?.reshape(x.shape())?,
+        None => x.broadcast_add(v),
+    }
+}
+
+/// `x · v` with `v` broadcast over `x`'s leading dimensions (see [`repeat_rows`]).
+pub fn mul_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
+    match leading_repeats(x, v) {
+        Some(1) => x.broadcast_mul(v),
+        Some(n) => x * repeat_rows(v, n)?.reshape(x.shape())?,
+        None => x.broadcast_mul(v),
+    }
+}
+
+/// A fully connected layer `y = x Wᵀ + b` on `(.., in)` inputs, PyTorch names (`weight`
+/// `(out, in)`, `bias` `(out)`) and candle's/PyTorch's initialisation; the bias is added with
+/// [`add_rows`].
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+/// A [`Linear`] layer from `in_dim` to `out_dim` features.
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
+    let weight = vb.get_with_hints(
+        (out_dim, in_dim),
+        "weight",
+        candle_nn::init::DEFAULT_KAIMING_NORMAL,
+    )?;
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let bias = vb.get_with_hints(
+        out_dim,
+        "bias",
+        candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )?;
+    Ok(Linear { weight, bias })
+}
+
+impl Linear {
+    /// `(.., in) -> (.., out)`.
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let n = x.elem_count() / in_dim.max(1);
+        let y = x.reshape((n, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = add_rows(&y, &self.bias)?;
+        let mut out = dims.to_vec();
+        if let Some(last) = out.last_mut() {
+            *last = self.weight.dim(0)?;
+        }
+        y.reshape(out)
+    }
+}
 
 /// Layer norm over the last dimension, built from primitives so it backpropagates.
 #[derive(Debug, Clone)]
@@ -29,13 +111,19 @@ impl LayerNorm {
         })
     }
 
-    /// `(.., D) -> (.., D)`.
+    /// `(.., D) -> (.., D)`: `ops::layer_norm_slow`'s normalisation, with the affine applied by
+    /// [`mul_rows`]/[`add_rows`].
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        ops::layer_norm_slow(x, &self.weight, &self.bias, LN_EPS)
+        let d = x.dim(D::Minus1)?;
+        let mean = (x.sum_keepdim(D::Minus1)? / d as f64)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = (xc.sqr()?.sum_keepdim(D::Minus1)? / d as f64)?;
+        let xn = xc.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
+        add_rows(&mul_rows(&xn, &self.weight)?, &self.bias)
     }
 }
 
-/// Group norm over `(N, C, H, W)`, built from primitives so it backpropagates.
+/// Group norm over channels-first maps `(C, N, H, W)`, built from primitives so it backpropagates.
 #[derive(Debug, Clone)]
 pub struct GroupNorm {
     weight: Tensor,
@@ -57,17 +145,29 @@ impl GroupNorm {
         })
     }
 
-    /// `(N, C, H, W) -> (N, C, H, W)`.
+    /// Group norm on channels-first maps `(C, N, H, W) -> (C, N, H, W)`: statistics on a
+    /// `(G, N, C/G·H·W)` copy (reductions over the last dimension), the per-channel affine in
+    /// the channels-first layout, so that every reduction of the backward pass runs over
+    /// trailing dimensions — candle's fast path (its general strided sum costs a division
+    /// per element and reduced dimension).
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (n, c, h, w) = x.dims4()?;
-        let g = x.reshape((n, self.groups, (c / self.groups) * h * w))?;
-        let mean = g.mean_keepdim(D::Minus1)?;
-        let g = g.broadcast_sub(&mean)?;
-        let var = g.sqr()?.mean_keepdim(D::Minus1)?;
-        let g = g.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
-        g.reshape((n, c, h, w))?
-            .broadcast_mul(&self.weight.reshape((1, c, 1, 1))?)?
-            .broadcast_add(&self.bias.reshape((1, c, 1, 1))?)
+        let (c, n, h, w) = x.dims4()?;
+        let g = self.groups;
+        let t = x
+            .reshape((g, c / g, n, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((g, n, (c / g) * h * w))?;
+        let mean = t.mean_keepdim(D::Minus1)?;
+        let t = t.broadcast_sub(&mean)?;
+        let var = t.sqr()?.mean_keepdim(D::Minus1)?;
+        let t = t.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
+        t.reshape((g, n, c / g, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((c, n, h, w))?
+            .broadcast_mul(&self.weight.reshape((c, 1, 1, 1))?)?
+            .broadcast_add(&self.bias.reshape((c, 1, 1, 1))?)
     }
 }
 
@@ -100,10 +200,10 @@ impl Attention {
         vb: VarBuilder,
     ) -> candle_core::Result<Self> {
         Ok(Self {
-            q: candle_nn::linear(hidden, hidden, vb.pp("q_proj"))?,
-            k: candle_nn::linear(hidden, hidden, vb.pp("k_proj"))?,
-            v: candle_nn::linear(hidden, hidden, vb.pp("v_proj"))?,
-            out: candle_nn::linear(hidden, hidden, vb.pp("out_proj"))?,
+            q: linear(hidden, hidden, vb.pp("q_proj"))?,
+            k: linear(hidden, hidden, vb.pp("k_proj"))?,
+            v: linear(hidden, hidden, vb.pp("v_proj"))?,
+            out: linear(hidden, hidden, vb.pp("out_proj"))?,
             heads,
             dropout,
         })
@@ -161,8 +261,8 @@ impl FeedForward {
         vb: VarBuilder,
     ) -> candle_core::Result<Self> {
         Ok(Self {
-            fc1: candle_nn::linear(hidden, feedforward, vb.pp("linear1"))?,
-            fc2: candle_nn::linear(feedforward, hidden, vb.pp("linear2"))?,
+            fc1: linear(hidden, feedforward, vb.pp("linear1"))?,
+            fc2: linear(feedforward, hidden, vb.pp("linear2"))?,
             dropout,
         })
     }

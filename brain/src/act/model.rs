@@ -4,11 +4,11 @@
 use std::path::Path;
 
 use candle_core::{D, DType, Module, Tensor};
-use candle_nn::{Conv2d, Linear, VarBuilder, VarMap};
+use candle_nn::{Conv2d, VarBuilder, VarMap};
 
 use super::backbone::{ImageBackbone, is_frozen};
 use super::config::ActConfig;
-use super::layers::{key_padding_mask, sine_1d, sine_2d};
+use super::layers::{self, Linear, key_padding_mask, sine_1d, sine_2d};
 use super::transformer::{Decoder, Encoder, LayerDims};
 use crate::BrainError;
 
@@ -123,7 +123,7 @@ impl Act {
         };
         let (fh, fw) = cfg.feature_map();
         let language_proj = if cfg.language_dim > 0 {
-            Some(candle_nn::linear(
+            Some(layers::linear(
                 cfg.language_dim,
                 d,
                 vb.pp("encoder_language_input_proj"),
@@ -141,13 +141,9 @@ impl Act {
                 vb.pp("encoder_img_feat_input_proj"),
             )?,
             camera_embed: vb.get_with_hints((cfg.cameras, 1, d), "encoder_camera_embed", small)?,
-            state_proj: candle_nn::linear(
-                cfg.state_dim,
-                d,
-                vb.pp("encoder_robot_state_input_proj"),
-            )?,
+            state_proj: layers::linear(cfg.state_dim, d, vb.pp("encoder_robot_state_input_proj"))?,
             language_proj,
-            latent_proj: candle_nn::linear(cfg.latent, d, vb.pp("encoder_latent_input_proj"))?,
+            latent_proj: layers::linear(cfg.latent, d, vb.pp("encoder_latent_input_proj"))?,
             pos_1d: vb.get_with_hints(
                 (cfg.one_d_tokens(), d),
                 "encoder_1d_feature_pos_embed",
@@ -157,25 +153,21 @@ impl Act {
             encoder: Encoder::new(cfg.encoder_layers, dims, vb.pp("encoder"))?,
             decoder: Decoder::new(cfg.decoder_layers, dims, vb.pp("decoder"))?,
             queries: vb.get_with_hints((cfg.chunk, d), "decoder_pos_embed", small)?,
-            action_head: candle_nn::linear(d, cfg.action_dim, vb.pp("action_head"))?,
+            action_head: layers::linear(d, cfg.action_dim, vb.pp("action_head"))?,
             cvae_cls: vb.get_with_hints((1, 1, d), "vae_encoder_cls_embed", small)?,
-            cvae_state_proj: candle_nn::linear(
+            cvae_state_proj: layers::linear(
                 cfg.state_dim,
                 d,
                 vb.pp("vae_encoder_robot_state_input_proj"),
             )?,
-            cvae_action_proj: candle_nn::linear(
+            cvae_action_proj: layers::linear(
                 cfg.action_dim,
                 d,
                 vb.pp("vae_encoder_action_input_proj"),
             )?,
             cvae_pos: sine_1d(cfg.chunk + 2, d, &dev)?.unsqueeze(0)?,
             cvae_encoder: Encoder::new(cfg.cvae_layers, dims, vb.pp("vae_encoder"))?,
-            cvae_out: candle_nn::linear(
-                d,
-                2 * cfg.latent,
-                vb.pp("vae_encoder_latent_output_proj"),
-            )?,
+            cvae_out: layers::linear(d, 2 * cfg.latent, vb.pp("vae_encoder_latent_output_proj"))?,
             cfg: cfg.clone(),
         })
     }

@@ -546,7 +546,20 @@ fn norms_match_candle_reference() {
     let w = Tensor::ones(8, DType::F32, &dev).unwrap();
     let bias = Tensor::zeros(8, DType::F32, &dev).unwrap();
     let reference = candle_nn::GroupNorm::new(w.clone(), bias.clone(), 8, 8, 1e-5).unwrap();
-    assert!(max_abs_diff(&ours.forward(&x).unwrap(), &reference.forward(&x).unwrap()) < 1e-5);
+    let cnhw = |gn: &layers::GroupNorm, x: &Tensor| {
+        gn.forward(&x.transpose(0, 1).unwrap())
+            .unwrap()
+            .transpose(0, 1)
+            .unwrap()
+    };
+    assert!(max_abs_diff(&cnhw(&ours, &x), &reference.forward(&x).unwrap()) < 1e-5);
+    // 16 channels in 8 groups of 2.
+    let x16 = det(&[2, 16, 3, 2], 0.7);
+    let ours16 = layers::GroupNorm::new(16, vb.pp("gn16")).unwrap();
+    let w16 = Tensor::ones(16, DType::F32, &dev).unwrap();
+    let b16 = Tensor::zeros(16, DType::F32, &dev).unwrap();
+    let reference16 = candle_nn::GroupNorm::new(w16, b16, 16, 8, 1e-5).unwrap();
+    assert!(max_abs_diff(&cnhw(&ours16, &x16), &reference16.forward(&x16).unwrap()) < 1e-5);
 
     let y = det(&[2, 3, 8], 0.9);
     let ln = layers::LayerNorm::new(8, vb.pp("ln")).unwrap();

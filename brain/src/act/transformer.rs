@@ -6,7 +6,7 @@
 use candle_core::Tensor;
 use candle_nn::VarBuilder;
 
-use super::layers::{Attention, FeedForward, LayerNorm, dropout};
+use super::layers::{self, Attention, FeedForward, LayerNorm, dropout};
 
 /// Post-norm residual connection: `norm(x + dropout(y))`.
 fn add_norm(
@@ -34,7 +34,7 @@ pub struct LayerDims {
 
 fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> candle_core::Result<Tensor> {
     match pos {
-        Some(p) => x.broadcast_add(p),
+        Some(p) => layers::add_rows(x, p),
         None => Ok(x.clone()),
     }
 }
@@ -141,11 +141,11 @@ impl DecoderLayer {
         query_pos: &Tensor,
         train: bool,
     ) -> candle_core::Result<Tensor> {
-        let qk = x.broadcast_add(query_pos)?;
+        let qk = layers::add_rows(x, query_pos)?;
         let a = self.self_attn.forward(&qk, &qk, x, None, train)?;
         let x = add_norm(&self.norm1, x, &a, self.dropout, train)?;
-        let q = x.broadcast_add(query_pos)?;
-        let k = memory.broadcast_add(memory_pos)?;
+        let q = layers::add_rows(&x, query_pos)?;
+        let k = layers::add_rows(memory, memory_pos)?;
         let a = self.cross_attn.forward(&q, &k, memory, None, train)?;
         let x = add_norm(&self.norm2, &x, &a, self.dropout, train)?;
         let f = self.ff.forward(&x, train)?;
