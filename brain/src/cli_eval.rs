@@ -99,7 +99,7 @@ pub struct DemoArgs {
     fresh: bool,
 }
 
-/// Ctrl-C sets the flag; the library kills its children and returns.
+/// Ctrl-C (and SIGTERM) sets the flag; the library kills its children and returns.
 fn stop_flag() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();

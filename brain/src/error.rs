@@ -36,7 +36,7 @@ pub enum BrainError {
     /// or failed; the text names it and quotes its log.
     #[error("{0}")]
     Process(String),
-    /// Stopped by Ctrl-C.
-    #[error("interrupted (Ctrl-C); child processes were stopped")]
+    /// Stopped by Ctrl-C or SIGTERM.
+    #[error("interrupted (Ctrl-C or SIGTERM); child processes were stopped")]
     Interrupted,
 }
