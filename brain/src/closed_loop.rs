@@ -10,6 +10,7 @@
 //! <out>/report.json
 //! <out>/<label>/runs/run-*.mcap       one per trial
 //! <out>/<label>/figures/gripper_{angle,torque}.png, histograms.json, histograms.rrd
+//! <out>/<label>/trials.jsonl         each trial as `bilat-edge run --json` reported it
 //! <out>/<label>/logs/{serve,edge-<i>,histograms}.log
 //! ```
 //!
@@ -224,8 +225,14 @@ pub struct ModelReport {
     pub runs_skipped: Vec<(PathBuf, String)>,
     /// PNG figures (empty when `bilat-dash` is missing or failed; see `notes`).
     pub figures: Vec<PathBuf>,
-    /// Anything worth knowing (missing figures, missing trials, unseen instructions).
+    /// Anything worth knowing (missing figures, missing trials, unseen instructions, a
+    /// machine that could not keep real time).
     pub notes: Vec<String>,
+    /// Share of the trials' 1 kHz control ticks that started late (from the edges' reports).
+    pub late_tick_share: Option<f64>,
+    /// Each trial as `bilat-edge run --json` reported it (+ `instruction`); also in
+    /// `<out>/<label>/trials.jsonl`, which `--rescore` reads back.
+    pub edge_trials: Vec<serde_json::Value>,
     /// Rows and grade.
     #[serde(flatten)]
     pub score: ModelScore,
@@ -399,9 +406,11 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
         create_dir(&runs_dir)?;
         create_dir(&logs)?;
         let mut notes = Vec::new();
-        if let Some(edge) = &edge {
+        let trials_file = dir.join("trials.jsonl");
+        let edge_trials = if let Some(edge) = &edge {
             clear_runs(&runs_dir)?;
-            run_model(
+            std::fs::remove_file(&trials_file).ok();
+            let t = run_model(
                 cfg,
                 model,
                 &instructions,
@@ -412,6 +421,34 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
                 &ui,
                 stop,
             )?;
+            let text = t.iter().fold(String::new(), |mut acc, v| {
+                let _ = writeln!(acc, "{v}");
+                acc
+            });
+            std::fs::write(&trials_file, text).map_err(|error| BrainError::Io {
+                path: trials_file.clone(),
+                error,
+            })?;
+            t
+        } else {
+            std::fs::read_to_string(&trials_file)
+                .map(|t| {
+                    t.lines()
+                        .filter_map(|l| serde_json::from_str(l).ok())
+                        .collect()
+                })
+                .unwrap_or_default()
+        };
+        let late_ticks = late_tick_share(&edge_trials);
+        if let Some(l) = late_ticks.filter(|l| *l > LATE_TICKS_WARN) {
+            let n = format!(
+                "{:.0} % of the control ticks started late: this machine did not keep real time \
+                 (trials run at wall-clock pace), so the results may be pessimistic; \
+                 --sequential runs one edge at a time",
+                100.0 * l
+            );
+            ui.line(&format!("warning: {}: {n}", model.label));
+            notes.push(n);
         }
         let evaluate::Folder {
             records,
@@ -488,6 +525,8 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
             runs_skipped,
             figures,
             notes,
+            late_tick_share: late_ticks,
+            edge_trials,
             score,
         });
     }
@@ -576,7 +615,7 @@ fn wait_ready(
     }
 }
 
-/// serve + the edge runs of one model.
+/// serve + the edge runs of one model; returns the edges' `--json` trial lines.
 #[allow(clippy::too_many_arguments)]
 fn run_model(
     cfg: &EvalConfig,
@@ -588,7 +627,7 @@ fn run_model(
     logs: &Path,
     ui: &Ui,
     stop: &AtomicBool,
-) -> Result<(), BrainError> {
+) -> Result<Vec<serde_json::Value>, BrainError> {
     let pid = std::process::id();
     let label = &model.label;
     let robots: Vec<String> = (0..instructions.len())
@@ -660,6 +699,21 @@ fn run_model(
     let mut running: Vec<Proc> = Vec::new();
     let mut done = 0usize;
     let mut seen = vec![0usize; instructions.len()];
+    let mut trials: Vec<serde_json::Value> = Vec::new();
+    let mut on_line = |i: usize, line: &str| {
+        if let Some((summary, mut v)) = trial_line(line) {
+            seen[i] += 1;
+            ui.bar.inc(1);
+            ui.line(&format!(
+                "{label}  {:<28} trial {}/{}  {summary}",
+                instructions[i], seen[i], cfg.trials
+            ));
+            if let Some(o) = v.as_object_mut() {
+                o.insert("instruction".into(), instructions[i].clone().into());
+            }
+            trials.push(v);
+        }
+    };
     loop {
         while running.len() < parallel {
             let Some(i) = pending.pop_front() else { break };
@@ -672,14 +726,7 @@ fn run_model(
         ));
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok((i, line)) => {
-                if let Some(t) = trial_line(&line) {
-                    seen[i] += 1;
-                    ui.bar.inc(1);
-                    ui.line(&format!(
-                        "{label}  {:<28} trial {}/{}  {t}",
-                        instructions[i], seen[i], cfg.trials
-                    ));
-                }
+                on_line(i, &line);
                 continue;
             }
             Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => {}
@@ -719,21 +766,15 @@ fn run_model(
     }
     // Lines still queued (the reader threads are joined: all are in the channel).
     while let Ok((i, line)) = rx.try_recv() {
-        if let Some(t) = trial_line(&line) {
-            seen[i] += 1;
-            ui.bar.inc(1);
-            ui.line(&format!(
-                "{label}  {:<28} trial {}/{}  {t}",
-                instructions[i], seen[i], cfg.trials
-            ));
-        }
+        on_line(i, &line);
     }
     serve.kill();
-    Ok(())
+    Ok(trials)
 }
 
-/// A short summary of one `bilat-edge run --json` trial line; `None` for other lines.
-fn trial_line(line: &str) -> Option<String> {
+/// A short summary of one `bilat-edge run --json` trial line, and the line parsed; `None` for
+/// other lines.
+fn trial_line(line: &str) -> Option<(String, serde_json::Value)> {
     let v: serde_json::Value = serde_json::from_str(line.trim()).ok()?;
     let seed = v.get("seed")?.as_u64()?;
     let stages = v.get("stages")?.as_array()?;
@@ -750,13 +791,33 @@ fn trial_line(line: &str) -> Option<String> {
         })
         .collect();
     let hold = v.get("hold_s").and_then(serde_json::Value::as_f64);
-    Some(format!(
+    let summary = format!(
         "seed {seed}  {}{}",
         st.join("  "),
         hold.map(|h| format!("  (hold {h:.2} s)"))
             .unwrap_or_default()
-    ))
+    );
+    Some((summary, v))
 }
+
+/// Share of control ticks that started late over `trials` (`bilat-edge run --json` lines:
+/// `late_ticks` of `duration_s` at 1 kHz); `None` without data.
+pub fn late_tick_share(trials: &[serde_json::Value]) -> Option<f64> {
+    let (mut late, mut ticks) = (0.0, 0.0);
+    for t in trials {
+        if let (Some(l), Some(d)) = (
+            t.get("late_ticks").and_then(serde_json::Value::as_f64),
+            t.get("duration_s").and_then(serde_json::Value::as_f64),
+        ) {
+            late += l;
+            ticks += d * 1000.0;
+        }
+    }
+    (ticks > 0.0).then(|| late / ticks)
+}
+
+/// A late-tick share above which the report warns that the machine could not keep real time.
+pub const LATE_TICKS_WARN: f64 = 0.05;
 
 /// `bilat-dash histograms --train … --runs … --out <dir>/figures`; returns the PNGs.
 fn draw_histograms(
@@ -993,10 +1054,16 @@ mod tests {
     fn trial_lines_are_summarised() {
         let l = r#"{"seed":1003,"stages":[7.5,null,null],"success":false,"hold_s":0.25}"#;
         assert_eq!(
-            trial_line(l).as_deref(),
+            trial_line(l).map(|t| t.0).as_deref(),
             Some("seed 1003  pick ✓ 7.5s  move ✗  place ✗  (hold 0.25 s)")
         );
         assert_eq!(trial_line("3/5 trials stacked the cup"), None);
+        let t = [
+            serde_json::json!({"late_ticks": 10, "duration_s": 2.0}),
+            serde_json::json!({"late_ticks": 50, "duration_s": 4.0}),
+        ];
+        assert!((late_tick_share(&t).expect("share") - 0.01).abs() < 1e-12);
+        assert_eq!(late_tick_share(&[]), None);
     }
 
     #[test]

@@ -203,6 +203,15 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
             .is_some_and(|n| n.to_string_lossy().starts_with("run-"))
     }));
     assert_eq!(models[0]["run_files"].as_array().expect("files").len(), 2);
+    // The edges' own trial reports ride along (seed per trial, late-tick share in [0, 1]).
+    let edge_trials = models[0]["edge_trials"].as_array().expect("edge trials");
+    let mut trial_seeds: Vec<u64> = edge_trials
+        .iter()
+        .map(|t| t["seed"].as_u64().expect("seed"))
+        .collect();
+    trial_seeds.sort_unstable();
+    assert_eq!(trial_seeds, vec![500, 501]);
+    null_or_in(&models[0]["late_tick_share"], 0.0, 1.0, "late-tick share");
     let figures = models[0]["figures"].as_array().expect("figures");
     assert_eq!(figures.len(), 2, "{}", models[0]["notes"]);
     for f in figures {
