@@ -117,9 +117,13 @@ impl Act {
             feedforward: cfg.feedforward,
             dropout: cfg.dropout as f32,
         };
-        let small = candle_nn::Init::Randn {
+        // Learned embeddings start as PyTorch's `nn.Embedding` (ACT's choice): N(0, 1), the
+        // same scale as the layer-normed tokens they are added to. Measured: with N(0, 0.02)
+        // the action queries stayed ~2 % of the token norm after 3000 steps and every query
+        // decoded the same action — flat chunks.
+        let embedding = candle_nn::Init::Randn {
             mean: 0.0,
-            stdev: 0.02,
+            stdev: 1.0,
         };
         let (fh, fw) = cfg.feature_map();
         let language_proj = if cfg.language_dim > 0 {
@@ -140,21 +144,25 @@ impl Act {
                 candle_nn::Conv2dConfig::default(),
                 vb.pp("encoder_img_feat_input_proj"),
             )?,
-            camera_embed: vb.get_with_hints((cfg.cameras, 1, d), "encoder_camera_embed", small)?,
+            camera_embed: vb.get_with_hints(
+                (cfg.cameras, 1, d),
+                "encoder_camera_embed",
+                embedding,
+            )?,
             state_proj: layers::linear(cfg.state_dim, d, vb.pp("encoder_robot_state_input_proj"))?,
             language_proj,
             latent_proj: layers::linear(cfg.latent, d, vb.pp("encoder_latent_input_proj"))?,
             pos_1d: vb.get_with_hints(
                 (cfg.one_d_tokens(), d),
                 "encoder_1d_feature_pos_embed",
-                small,
+                embedding,
             )?,
             img_pos: sine_2d(fh, fw, d, &dev)?,
             encoder: Encoder::new(cfg.encoder_layers, dims, vb.pp("encoder"))?,
             decoder: Decoder::new(cfg.decoder_layers, dims, vb.pp("decoder"))?,
-            queries: vb.get_with_hints((cfg.chunk, d), "decoder_pos_embed", small)?,
+            queries: vb.get_with_hints((cfg.chunk, d), "decoder_pos_embed", embedding)?,
             action_head: layers::linear(d, cfg.action_dim, vb.pp("action_head"))?,
-            cvae_cls: vb.get_with_hints((1, 1, d), "vae_encoder_cls_embed", small)?,
+            cvae_cls: vb.get_with_hints((1, 1, d), "vae_encoder_cls_embed", embedding)?,
             cvae_state_proj: layers::linear(
                 cfg.state_dim,
                 d,
