@@ -69,7 +69,7 @@ pub struct DemoArgs {
     /// Demonstrations per instruction.
     #[arg(long, default_value_t = demo::DEMO_EPISODES)]
     demos: usize,
-    /// Seed of the first demonstration (soft first, then strong, consecutive).
+    /// Seed of the first demonstration; both instructions use the same seeds (paired layouts).
     #[arg(long, default_value_t = 0)]
     demo_seed: u64,
     /// Training steps per model.

@@ -217,8 +217,13 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     let existing = evaluate::read_folder(&demos)
         .map(|f| f.records)
         .unwrap_or_default();
-    for (k, instruction) in [SOFT, STRONG].into_iter().enumerate() {
-        let first = cfg.demo_seed + (k * cfg.demos) as u64;
+    // Paired demonstrations: the same seeds (cup layouts) for both instructions, so that
+    // nothing but the instruction tells a soft demonstration from a strong one. With distinct
+    // seeds per instruction, each layout (visible in the images) identifies the instruction
+    // and the policy learns the grip from the cup's position instead of the words (measured:
+    // identical predicted grip for both instructions on the same observation).
+    for instruction in [SOFT, STRONG] {
+        let first = cfg.demo_seed;
         let seeds = first..first + cfg.demos as u64;
         let have = seeds
             .clone()
@@ -280,7 +285,14 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         ),
     );
     let this = procs::this_exe()?;
-    for (k, enc) in encoders.iter().enumerate() {
+    // The models train concurrently, one thread each: for the cpu config one thread is faster
+    // than two (candle's per-op parallelism costs more than it gains at this size), so on 2
+    // cores two single-threaded trainings finish in about the time of one. Their lines
+    // (validation, checkpoints) are printed with the encoder's name; full logs beside the
+    // checkpoints.
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let mut pending = Vec::new();
+    for enc in &encoders {
         let dir = models_root.join(enc.name());
         let mut cmd = Command::new(&this);
         cmd.arg("train")
@@ -310,18 +322,66 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             continue;
         }
         std::fs::remove_file(&marker).ok();
-        clock.note(&format!(
-            "model {}/{}: {}",
-            k + 1,
-            encoders.len(),
-            procs::command_text(&cmd)
-        ));
-        Proc::spawn_inherited(&format!("bilat-brain train --encoder {enc}"), &mut cmd)?
-            .wait(stop, Duration::from_hours(24))?;
-        std::fs::write(&marker, format!("{recipe}\n")).map_err(|error| BrainError::Io {
-            path: marker.clone(),
-            error,
-        })?;
+        pending.push((enc.name().to_owned(), cmd, recipe, marker));
+    }
+    let threads = if pending.len() > 1 { 1 } else { cores };
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, String)>(1024);
+    let mut waiting: std::collections::VecDeque<_> = pending.into_iter().enumerate().collect();
+    let mut running: Vec<(usize, String, Proc, String, PathBuf)> = Vec::new();
+    let mut failure = None;
+    while failure.is_none() && (!waiting.is_empty() || !running.is_empty()) {
+        while running.len() < cores.max(1) {
+            let Some((tag, (name, mut cmd, recipe, marker))) = waiting.pop_front() else {
+                break;
+            };
+            create_dir(&models_root)?;
+            cmd.env("RAYON_NUM_THREADS", threads.to_string());
+            clock.note(&format!("[{name}] {}", procs::command_text(&cmd)));
+            let log = models_root.join(format!("train-{name}.log"));
+            let p = Proc::spawn_logged(
+                &format!("bilat-brain train --encoder {name}"),
+                &mut cmd,
+                &log,
+                Some((tag, tx.clone())),
+            )?;
+            running.push((tag, name, p, recipe, marker));
+        }
+        while let Ok((tag, line)) = rx.try_recv() {
+            if let Some((_, name, ..)) = running.iter().find(|r| r.0 == tag) {
+                clock.note(&format!("[{name}] {line}"));
+            }
+        }
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            failure = Some(BrainError::Interrupted);
+            break;
+        }
+        let mut k = 0;
+        while k < running.len() {
+            if let Some(status) = running[k].2.try_status()? {
+                let (_, name, p, recipe, marker) = running.remove(k);
+                match p.check(status) {
+                    Ok(()) => {
+                        std::fs::write(&marker, format!("{recipe}\n")).map_err(|error| {
+                            BrainError::Io {
+                                path: marker.clone(),
+                                error,
+                            }
+                        })?;
+                        clock.note(&format!("[{name}] done"));
+                    }
+                    Err(e) => failure = Some(e),
+                }
+            } else {
+                k += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    if let Some(e) = failure {
+        for (_, _, mut p, ..) in running {
+            p.kill();
+        }
+        return Err(e);
     }
 
     // 3. Closed-loop evaluation.

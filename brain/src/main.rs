@@ -115,6 +115,15 @@ enum Command {
         /// ends: the moments the instruction decides); the rest is drawn uniformly. 0 = uniform.
         #[arg(long, default_value_t = 0.0)]
         transition_fraction: f64,
+        /// Override the batch size of the config.
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Override the AdamW learning rate of the config.
+        #[arg(long)]
+        lr: Option<f64>,
+        /// Override the chunk length (actions per prediction, at the camera rate) of the config.
+        #[arg(long)]
+        chunk: Option<usize>,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -194,6 +203,11 @@ enum Command {
         /// Samples evaluated (evenly spaced over all recordings).
         #[arg(long, default_value_t = 512)]
         samples: usize,
+        /// Also write a CSV trace: for every episode, every 10th camera frame of the first
+        /// DABI phase, the recorded leader angles and the predicted ones (first and last action
+        /// of the chunk) and the gripper torque — to see where along the task a policy drifts.
+        #[arg(long, value_name = "FILE.csv")]
+        trace: Option<PathBuf>,
     },
 }
 
@@ -248,6 +262,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             backbone_weights,
             beta,
             transition_fraction,
+            batch,
+            lr,
+            chunk,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -255,6 +272,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             if let Some(beta) = beta {
                 act.beta = beta;
+            }
+            if let Some(batch) = batch {
+                act.batch = batch;
+            }
+            if let Some(lr) = lr {
+                act.lr = lr;
+            }
+            if let Some(chunk) = chunk {
+                act.chunk = chunk;
             }
             let enc = text::load(&encoder.config())?;
             let mut cache = EmbeddingCache::new(enc);
@@ -429,6 +455,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             data,
             encoder_dir,
             samples,
+            trace,
         } => {
             let device = candle_core::Device::Cpu;
             let policy = checkpoint::load(&model, &device)?;
@@ -472,6 +499,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             for (instr, tau, n) in sens {
                 println!("  {instr:<32} {tau:7.4} N·m  ({n} samples)");
+            }
+            if let Some(path) = trace {
+                let rows = train::trace(&policy.model, &ds, &mut cache, true, 10, &path, &device)?;
+                println!("trace: {rows} rows in {}", path.display());
             }
             Ok(())
         }

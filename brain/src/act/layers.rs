@@ -36,18 +36,16 @@ fn leading_repeats(x: &Tensor, v: &Tensor) -> Option<usize> {
 /// broadcast falls back to `broadcast_add`.
 pub fn add_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     match leading_repeats(x, v) {
-        Some(1) => x.broadcast_add(v),
-        Some(n) => x + repeat_rows(v, n)?.reshape(x.shape())?,
-        None => x.broadcast_add(v),
+        Some(n) if n > 1 => x + repeat_rows(v, n)?.reshape(x.shape())?,
+        _ => x.broadcast_add(v),
     }
 }
 
 /// `x · v` with `v` broadcast over `x`'s leading dimensions (see [`repeat_rows`]).
 pub fn mul_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     match leading_repeats(x, v) {
-        Some(1) => x.broadcast_mul(v),
-        Some(n) => x * repeat_rows(v, n)?.reshape(x.shape())?,
-        None => x.broadcast_mul(v),
+        Some(n) if n > 1 => x * repeat_rows(v, n)?.reshape(x.shape())?,
+        _ => x.broadcast_mul(v),
     }
 }
 
