@@ -20,10 +20,24 @@ use crate::BrainError;
 /// How often waits look at the child and the stop flag.
 const POLL: Duration = Duration::from_millis(100);
 
-/// This executable (`bilat-brain`).
+/// This executable (`bilat-brain`). When the file was replaced while we run (a `cargo build`
+/// during a long demo), Linux reports `<path> (deleted)`: the path itself, now holding the new
+/// build, is what to run.
 pub fn this_exe() -> Result<PathBuf, BrainError> {
-    std::env::current_exe()
-        .map_err(|e| BrainError::Process(format!("cannot find this executable's path: {e}")))
+    let exe = std::env::current_exe()
+        .map_err(|e| BrainError::Process(format!("cannot find this executable's path: {e}")))?;
+    Ok(undeleted(exe))
+}
+
+/// `<path> (deleted)` → `<path>` when `<path>` exists.
+fn undeleted(exe: PathBuf) -> PathBuf {
+    if let Some(s) = exe.to_str()
+        && let Some(original) = s.strip_suffix(" (deleted)")
+        && Path::new(original).is_file()
+    {
+        return PathBuf::from(original);
+    }
+    exe
 }
 
 /// Where a sibling binary `name` of this executable would be.
@@ -296,6 +310,19 @@ pub fn command_text(cmd: &Command) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_replaced_executable_is_found_at_its_path() {
+        let dir = std::env::temp_dir().join(format!("bilat-procs3-{}", std::process::id()));
+        create_dir(&dir).expect("dir");
+        let exe = dir.join("bilat-brain");
+        std::fs::write(&exe, b"new build").expect("write");
+        let deleted = PathBuf::from(format!("{} (deleted)", exe.display()));
+        assert_eq!(undeleted(deleted), exe);
+        let gone = dir.join("gone (deleted)");
+        assert_eq!(undeleted(gone.clone()), gone);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn a_dropped_guard_kills_its_process() {
