@@ -214,18 +214,48 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             n = cfg.demos
         ),
     );
-    let existing = evaluate::read_folder(&demos)
-        .map(|f| f.records)
-        .unwrap_or_default();
+    let folder = evaluate::read_folder(&demos).unwrap_or_default();
+    // The seeds of this configuration (both instructions, see below). Recordings of another
+    // configuration (other seeds or --demos) would silently join the training data: the folder
+    // is the demo's own, so they go.
+    let demo_seeds = cfg.demo_seed..cfg.demo_seed + cfg.demos as u64;
+    let wanted = |r: &evaluate::EpisodeRecord| {
+        [SOFT, STRONG].contains(&r.instruction.as_str())
+            && demo_seeds.contains(&r.seed)
+            && r.mode == "teleop"
+    };
+    let stale: Vec<PathBuf> = folder
+        .records
+        .iter()
+        .filter(|r| !wanted(r))
+        .map(|r| r.path.clone())
+        .chain(folder.skipped.iter().map(|(p, _)| p.clone()))
+        .collect();
+    for p in &stale {
+        std::fs::remove_file(p).map_err(|error| BrainError::Io {
+            path: p.clone(),
+            error,
+        })?;
+    }
+    if !stale.is_empty() {
+        let n = format!(
+            "removed {} recording(s) of another demo configuration (or unreadable) from {}",
+            stale.len(),
+            demos.display()
+        );
+        clock.note(&n);
+        notes.push(n);
+    }
+    let existing: Vec<evaluate::EpisodeRecord> =
+        folder.records.into_iter().filter(|r| wanted(r)).collect();
     // Paired demonstrations: the same seeds (cup layouts) for both instructions, so that
     // nothing but the instruction tells a soft demonstration from a strong one. With distinct
     // seeds per instruction, each layout (visible in the images) identifies the instruction
     // and the policy learns the grip from the cup's position instead of the words (measured:
     // identical predicted grip for both instructions on the same observation).
     for instruction in [SOFT, STRONG] {
-        let first = cfg.demo_seed;
-        let seeds = first..first + cfg.demos as u64;
-        let have = seeds
+        let first = demo_seeds.start;
+        let have = demo_seeds
             .clone()
             .filter(|s| {
                 existing
@@ -291,6 +321,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     // (validation, checkpoints) are printed with the encoder's name; full logs beside the
     // checkpoints.
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let data_id = fingerprint(&demos);
     let mut pending = Vec::new();
     for enc in &encoders {
         let dir = models_root.join(enc.name());
@@ -303,11 +334,15 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             .arg(&dir)
             .args(["--steps", &cfg.train_steps.to_string()])
             .args(&cfg.train_args);
-        // The command without the executable and --out: what makes the checkpoint.
-        let recipe = procs::command_text(&cmd)
-            .split_once(' ')
-            .map(|(_, rest)| rest.to_owned())
-            .unwrap_or_default();
+        // The command without the executable, and the demonstrations it read: what makes the
+        // checkpoint.
+        let recipe = format!(
+            "{}  # data: {data_id}",
+            procs::command_text(&cmd)
+                .split_once(' ')
+                .map(|(_, rest)| rest.to_owned())
+                .unwrap_or_default()
+        );
         let marker = dir.join("demo-train.txt");
         let reusable = !cfg.fresh
             && std::fs::read_to_string(&marker).is_ok_and(|m| m.trim() == recipe)
@@ -465,6 +500,23 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         notes,
         wall_s,
     })
+}
+
+/// The `*.mcap` files of `dir` with their sizes, sorted: which demonstrations a model saw.
+fn fingerprint(dir: &Path) -> String {
+    let mut files: Vec<String> = evaluate::mcap_files(dir)
+        .unwrap_or_default()
+        .iter()
+        .map(|p| {
+            let size = std::fs::metadata(p).map_or(0, |m| m.len());
+            let name = p
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+            format!("{name}:{size}")
+        })
+        .collect();
+    files.sort();
+    files.join(",")
 }
 
 /// The trial to replay: of the last Bi-LAT model (the last non-`none` one), a successful
