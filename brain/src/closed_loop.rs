@@ -383,8 +383,13 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
     let total = (models.len() * instructions.len() * cfg.trials) as u64;
     let ui = Ui::new(if cfg.rescore { 0 } else { total });
     ui.line(&format!(
-        "evaluating {} model(s) [{}] on {} instruction(s), {} trial(s) each; training data {} \
-         ({} demonstrations); output {}",
+        "{} {} model(s) [{}] on {} instruction(s){}; training data {} ({} demonstrations); \
+         output {}",
+        if cfg.rescore {
+            "rescoring the runs of"
+        } else {
+            "evaluating"
+        },
         models.len(),
         models
             .iter()
@@ -392,7 +397,11 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
             .collect::<Vec<_>>()
             .join(", "),
         instructions.len(),
-        cfg.trials,
+        if cfg.rescore {
+            String::new()
+        } else {
+            format!(", {} trial(s) each", cfg.trials)
+        },
         cfg.train_data.display(),
         train_records.len(),
         cfg.out.display()
