@@ -344,8 +344,12 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
                 .unwrap_or_default()
         );
         let marker = dir.join("demo-train.txt");
+        // Markers written before the data list was recorded hold the command alone: accepted
+        // when the command matches and no recording was removed from the demos folder above.
+        let command = recipe.split("  # data: ").next().unwrap_or_default();
         let reusable = !cfg.fresh
-            && std::fs::read_to_string(&marker).is_ok_and(|m| m.trim() == recipe)
+            && std::fs::read_to_string(&marker)
+                .is_ok_and(|m| m.trim() == recipe || (stale.is_empty() && m.trim() == command))
             && crate::checkpoint::read_meta(&dir).is_ok();
         if reusable {
             let n = format!(
