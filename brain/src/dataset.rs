@@ -314,22 +314,13 @@ pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, BrainError> {
         path: path.to_owned(),
         error: source,
     };
-    if path.is_file() {
-        return Ok(vec![path.to_owned()]);
-    }
     if !path.exists() {
         return Err(BrainError::Dataset(format!(
             "{} does not exist: give --data a folder of .mcap recordings (from `bilat-edge collect`) or .mcap files",
             path.display()
         )));
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-        .map_err(io)?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
+    let files = bilat_schemas::episode::mcap_files(path).map_err(io)?;
     if files.is_empty() {
         return Err(BrainError::Dataset(format!(
             "{} holds no .mcap recordings (collect some with `bilat-edge collect --out {}`)",

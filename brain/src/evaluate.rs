@@ -555,21 +555,13 @@ pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
     })
 }
 
-/// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file.
+/// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file; an error when
+/// there are none.
 pub fn mcap_files(dir: &Path) -> Result<Vec<PathBuf>, BrainError> {
-    if dir.is_file() {
-        return Ok(vec![dir.to_owned()]);
-    }
-    let entries = std::fs::read_dir(dir).map_err(|error| BrainError::Io {
+    let files = bilat_schemas::episode::mcap_files(dir).map_err(|error| BrainError::Io {
         path: dir.to_owned(),
         error,
     })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
     if files.is_empty() {
         return Err(BrainError::Dataset(format!(
             "{}: no .mcap recordings",

@@ -306,21 +306,13 @@ pub fn read_episode_grasp(path: &Path) -> Result<EpisodeGrasp, DashError> {
     })
 }
 
-/// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file.
+/// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file; an error when
+/// there are none.
 pub fn mcap_files(dir: &Path) -> Result<Vec<PathBuf>, DashError> {
-    if dir.is_file() {
-        return Ok(vec![dir.to_owned()]);
-    }
-    let entries = std::fs::read_dir(dir).map_err(|source| DashError::Io {
+    let files = bilat_schemas::episode::mcap_files(dir).map_err(|source| DashError::Io {
         path: dir.to_owned(),
         source,
     })?;
-    let mut files: Vec<PathBuf> = entries
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .collect();
-    files.sort();
     if files.is_empty() {
         return Err(DashError::NoRecordings(dir.to_owned()));
     }

@@ -17,12 +17,30 @@
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::Read;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::SchemaError;
+
+/// The `*.mcap` files of a folder, sorted by name, or `path` itself when it is a file (an
+/// empty list when the folder holds none: callers say what to do about that in their words).
+///
+/// # Errors
+/// The folder cannot be read (missing, not a folder, no permission).
+pub fn mcap_files(path: &Path) -> std::io::Result<Vec<PathBuf>> {
+    if path.is_file() {
+        return Ok(vec![path.to_owned()]);
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path)?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    Ok(files)
+}
 
 /// One message as stored: borrowed from the reader, valid during the callback.
 #[derive(Debug, Clone, Copy)]

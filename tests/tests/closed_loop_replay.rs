@@ -12,7 +12,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bilat_schemas::cdr::{decode, encode};
-use bilat_schemas::episode::{RawMessage, read_messages};
+use bilat_schemas::episode::{RawMessage, mcap_files, read_messages};
 use bilat_schemas::keys::{Stream, brain_liveliness};
 use bilat_schemas::msg::{ActionChunk, EpisodeMeta, Header, JointState, Observation};
 use zenoh::Wait as _;
@@ -33,12 +33,9 @@ fn topic<T: bilat_schemas::cdr::RosMessage>(path: &Path, name: &str) -> Vec<T> {
 }
 
 fn only_mcap(dir: &Path) -> std::path::PathBuf {
-    std::fs::read_dir(dir)
-        .expect("out dir")
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
-        .expect("an .mcap")
+    let files = mcap_files(dir).expect("out dir");
+    assert_eq!(files.len(), 1, "{files:?}");
+    files[0].clone()
 }
 
 /// The demonstration's leader at `t + i·period` for `i < steps` (1 kHz stream, nearest tick,

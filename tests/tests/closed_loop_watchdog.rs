@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bilat_schemas::cdr::{decode, encode};
-use bilat_schemas::episode::{RawMessage, read_messages};
+use bilat_schemas::episode::{RawMessage, mcap_files, read_messages};
 use bilat_schemas::keys::{Stream, brain_liveliness};
 use bilat_schemas::msg::{ActionChunk, EdgeStatus, Header, JointState, Observation};
 use zenoh::Wait as _;
@@ -179,11 +179,10 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
     assert!(answered > 100, "answered {answered} observations\n{log}");
     assert!(gone_at.is_some());
 
-    let file = std::fs::read_dir(&out)
+    let file = mcap_files(&out)
         .expect("out dir")
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .into_iter()
+        .next()
         .expect("a run-*.mcap");
     let msgs = read_all(&file);
     // No data lost: one follower joint state per millisecond, none missing.
