@@ -32,11 +32,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use bilat_schemas::cdr::decode;
-use bilat_schemas::episode::read_messages;
-use bilat_schemas::keys::Stream;
-use bilat_schemas::msg::{EpisodeMeta, JointState};
-use bilat_schemas::robot::RobotSpec;
 use serde::Serialize;
 
 use crate::BrainError;
@@ -502,44 +497,13 @@ pub struct EpisodeRecord {
 /// Reads one recording: its final `EpisodeMeta` and the follower gripper samples inside its
 /// grasp window. A file without a finished `EpisodeMeta` (the writer died) is an error.
 pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
-    let meta_topic = Stream::EpisodeMeta.topic();
-    let follower_topic = Stream::FollowerJointState.topic();
-    let mut meta: Option<EpisodeMeta> = None;
-    let mut gripper: Option<usize> = None;
-    let mut samples: Vec<(f64, f64, f64)> = Vec::new();
-    read_messages::<BrainError>(path, |m| {
-        if m.topic == meta_topic {
-            let me: EpisodeMeta = decode(m.data)?;
-            gripper = serde_json::from_str::<RobotSpec>(&me.robot_spec_json)
-                .ok()
-                .and_then(|s| s.gripper_indices().first().copied());
-            meta = Some(me);
-        } else if m.topic == follower_topic {
-            let js: JointState = decode(m.data)?;
-            let i = gripper.unwrap_or(js.position.len().saturating_sub(1));
-            if let (Some(a), Some(t)) = (js.position.get(i), js.effort.get(i)) {
-                samples.push((js.header.stamp.as_secs_f64(), *a, *t));
-            }
-        }
-        Ok(())
-    })?;
-    let meta = meta.filter(|m| m.finished).ok_or_else(|| {
+    let (meta, grasp) = bilat_schemas::episode::read_grasp(path)?.ok_or_else(|| {
         BrainError::Dataset(format!(
             "{}: no finished episode metadata (/episode/meta): the recording was cut short",
             path.display()
         ))
     })?;
-    let (start, end) = (meta.grasp_start_s, meta.grasp_end_s);
-    let grasped = start.is_finite() && end.is_finite();
-    let grasp = if grasped {
-        samples
-            .iter()
-            .filter(|(t, _, _)| *t >= start && *t <= end)
-            .map(|&(_, a, tq)| (a, tq))
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let grasped = meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite();
     Ok(EpisodeRecord {
         path: path.to_owned(),
         instruction: meta.instruction,

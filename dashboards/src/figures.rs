@@ -7,7 +7,7 @@
 //! different sizes compare).
 //!
 //! The grasp window of an episode is `[grasp_start_s, grasp_end_s]` of its final
-//! [`EpisodeMeta`]; the gripper joints are those of kind `gripper` in its robot spec.
+//! [`bilat_schemas::msg::EpisodeMeta`]; the gripper joints are those of kind `gripper` in its robot spec.
 //!
 //! ```
 //! use bilat_dashboards::figures::{Bins, ForceHistograms, Series};
@@ -23,11 +23,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use bilat_schemas::cdr::decode;
-use bilat_schemas::episode::read_messages;
-use bilat_schemas::keys::Stream;
-use bilat_schemas::msg::{EpisodeMeta, JointState};
-use bilat_schemas::robot::RobotSpec;
 use serde::Serialize;
 
 use crate::DashError;
@@ -256,53 +251,17 @@ pub struct EpisodeGrasp {
     pub samples: Vec<(f64, f64)>,
 }
 
-/// The gripper joint index of a meta's robot spec (the first gripper joint).
-pub fn gripper_index(meta: &EpisodeMeta) -> Option<usize> {
-    let spec: RobotSpec = serde_json::from_str(&meta.robot_spec_json).ok()?;
-    spec.gripper_indices().first().copied()
-}
+pub use bilat_schemas::episode::{gripper_index, in_grasp_window};
 
-/// The grasp samples `(t, angle, torque)` inside `meta`'s grasp window.
-pub fn in_grasp_window(meta: &EpisodeMeta, samples: &[(f64, f64, f64)]) -> Vec<(f64, f64)> {
-    if !(meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite()) {
-        return Vec::new();
-    }
-    samples
-        .iter()
-        .filter(|(t, _, _)| *t >= meta.grasp_start_s && *t <= meta.grasp_end_s)
-        .map(|&(_, a, tq)| (a, tq))
-        .collect()
-}
-
-/// Reads one recording's grasp samples. A file with no finished [`EpisodeMeta`] is an error.
+/// Reads one recording's grasp samples. A file with no finished `EpisodeMeta` is an error.
 pub fn read_episode_grasp(path: &Path) -> Result<EpisodeGrasp, DashError> {
-    let mut meta: Option<EpisodeMeta> = None;
-    let mut gripper: Vec<(f64, f64, f64)> = Vec::new();
-    let mut index: Option<usize> = None;
-    let meta_topic = Stream::EpisodeMeta.topic();
-    let follower_topic = Stream::FollowerJointState.topic();
-    read_messages::<DashError>(path, |m| {
-        if m.topic == meta_topic {
-            let me: EpisodeMeta = decode(m.data)?;
-            index = gripper_index(&me);
-            meta = Some(me);
-        } else if m.topic == follower_topic {
-            let js: JointState = decode(m.data)?;
-            let i = index.unwrap_or(js.position.len().saturating_sub(1));
-            if let (Some(a), Some(t)) = (js.position.get(i), js.effort.get(i)) {
-                gripper.push((js.header.stamp.as_secs_f64(), *a, *t));
-            }
-        }
-        Ok(())
-    })?;
-    let meta = meta
-        .filter(|m| m.finished)
+    let (meta, samples) = bilat_schemas::episode::read_grasp(path)?
         .ok_or_else(|| DashError::NoEpisodeMeta(path.to_owned()))?;
     Ok(EpisodeGrasp {
         path: path.to_owned(),
-        instruction: meta.instruction.clone(),
-        robot_id: meta.robot_id.clone(),
-        samples: in_grasp_window(&meta, &gripper),
+        instruction: meta.instruction,
+        robot_id: meta.robot_id,
+        samples,
     })
 }
 
@@ -690,6 +649,7 @@ fn glyph(c: char) -> [u8; 7] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bilat_schemas::msg::EpisodeMeta;
 
     #[test]
     fn bins_put_edges_where_they_belong() {

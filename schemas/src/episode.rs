@@ -23,6 +23,10 @@ use mcap::records::Record;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::SchemaError;
+use crate::cdr::decode;
+use crate::keys::Stream;
+use crate::msg::{EpisodeMeta, JointState};
+use crate::robot::RobotSpec;
 
 /// The `*.mcap` files of a folder, sorted by name, or `path` itself when it is a file (an
 /// empty list when the folder holds none: callers say what to do about that in their words).
@@ -40,6 +44,60 @@ pub fn mcap_files(path: &Path) -> std::io::Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     Ok(files)
+}
+
+/// Index of the first gripper joint in the robot spec an episode records, if it names one.
+pub fn gripper_index(meta: &EpisodeMeta) -> Option<usize> {
+    let spec: RobotSpec = serde_json::from_str(&meta.robot_spec_json).ok()?;
+    spec.gripper_indices().first().copied()
+}
+
+/// The samples `(t, angle, torque)` inside `meta`'s grasp window, as `(angle, torque)`; none
+/// when the episode had no grasp.
+pub fn in_grasp_window(meta: &EpisodeMeta, samples: &[(f64, f64, f64)]) -> Vec<(f64, f64)> {
+    if !(meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite()) {
+        return Vec::new();
+    }
+    samples
+        .iter()
+        .filter(|(t, _, _)| *t >= meta.grasp_start_s && *t <= meta.grasp_end_s)
+        .map(|&(_, a, tq)| (a, tq))
+        .collect()
+}
+
+/// `(angle [rad], torque [N·m])` samples of a gripper joint.
+pub type GripSamples = Vec<(f64, f64)>;
+
+/// A recording's final [`EpisodeMeta`] and its follower's first gripper joint `(angle,
+/// torque)` inside the grasp window (the grasp-phase samples of the force histograms and the
+/// evaluation). `None` when the file has no finished `EpisodeMeta` (the writer died).
+///
+/// # Errors
+/// The file cannot be read or a message does not decode.
+pub fn read_grasp(path: &Path) -> Result<Option<(EpisodeMeta, GripSamples)>, SchemaError> {
+    let meta_topic = Stream::EpisodeMeta.topic();
+    let follower_topic = Stream::FollowerJointState.topic();
+    let mut meta: Option<EpisodeMeta> = None;
+    let mut gripper: Option<usize> = None;
+    let mut samples: Vec<(f64, f64, f64)> = Vec::new();
+    read_messages::<SchemaError>(path, |m| {
+        if m.topic == meta_topic {
+            let me: EpisodeMeta = decode(m.data)?;
+            gripper = gripper_index(&me);
+            meta = Some(me);
+        } else if m.topic == follower_topic {
+            let js: JointState = decode(m.data)?;
+            let i = gripper.unwrap_or(js.position.len().saturating_sub(1));
+            if let (Some(a), Some(t)) = (js.position.get(i), js.effort.get(i)) {
+                samples.push((js.header.stamp.as_secs_f64(), *a, *t));
+            }
+        }
+        Ok(())
+    })?;
+    Ok(meta.filter(|m| m.finished).map(|m| {
+        let grasp = in_grasp_window(&m, &samples);
+        (m, grasp)
+    }))
 }
 
 /// One message as stored: borrowed from the reader, valid during the callback.
