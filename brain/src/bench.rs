@@ -270,6 +270,7 @@ pub fn demo_checkpoint(dir: &Path) -> Result<(), BrainError> {
             state_std: vec![1.0; d],
             action_mean: vec![0.0; d],
             action_std: vec![1.0; d],
+            action_relative: Vec::new(),
         },
         encoder,
         cameras: spec.cameras.clone(),

@@ -81,6 +81,12 @@ impl CheckpointMeta {
                 ));
             }
         }
+        if !self.norm.action_relative.is_empty() && self.norm.action_relative.len() != d {
+            return bad(format!(
+                "normalisation action_relative has {} values, the robot has {d}",
+                self.norm.action_relative.len()
+            ));
+        }
         if self.encoder.dim != self.act.language_dim {
             return bad(format!(
                 "encoder {} gives {}-dim embeddings but the model's language token takes {}",
@@ -240,6 +246,7 @@ mod tests {
                 state_std: vec![1.0; d],
                 action_mean: vec![0.0; d],
                 action_std: vec![1.0; d],
+                action_relative: Vec::new(),
             },
             encoder,
             spec,

@@ -61,6 +61,9 @@ pub struct DatasetConfig {
     pub bad_files: BadFiles,
     /// Smallest standard deviation used for normalisation [units of the dimension]. Default 0.01.
     pub std_floor: f32,
+    /// Predict joint angles and velocities relative to the observed follower state
+    /// ([`Normalization`]). Default on.
+    pub relative_actions: bool,
 }
 
 impl Default for DatasetConfig {
@@ -71,21 +74,34 @@ impl Default for DatasetConfig {
             val_fraction: 0.34,
             bad_files: BadFiles::Skip,
             std_floor: 0.01,
+            relative_actions: true,
         }
     }
 }
 
 /// Per-dimension mean and standard deviation of the follower state and the leader action.
+///
+/// Actions can be *relative*: for the dimensions marked in `action_relative` (the joint angles
+/// and velocities) the network's target is the leader's value minus the follower's value in
+/// the observation the chunk answers, so the targets are the motion still to come rather than
+/// the whole trajectory's spread. Measured: with absolute angles the validation error of the
+/// `cpu` config stayed larger than a chunk's own motion and every query decoded about the same
+/// action (flat chunks). Torques stay absolute (the leader's torque mirrors the follower's, so
+/// a difference would double it rather than cancel).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalization {
     /// Mean of the state vector.
     pub state_mean: Vec<f32>,
     /// Standard deviation of the state vector (floored).
     pub state_std: Vec<f32>,
-    /// Mean of the action vector.
+    /// Mean of the (relative where marked) action vector.
     pub action_mean: Vec<f32>,
-    /// Standard deviation of the action vector (floored).
+    /// Standard deviation of the (relative where marked) action vector (floored).
     pub action_std: Vec<f32>,
+    /// Per action dimension: relative to the observed follower state (true) or absolute.
+    /// Empty (checkpoints written before relative actions): all absolute.
+    #[serde(default)]
+    pub action_relative: Vec<bool>,
 }
 
 impl Normalization {
@@ -96,17 +112,28 @@ impl Normalization {
         }
     }
 
-    /// `(x − mean) / std` in place.
-    pub fn normalize_action(&self, x: &mut [f32]) {
-        for (i, v) in x.iter_mut().enumerate() {
-            *v = (*v - self.action_mean[i]) / self.action_std[i];
+    /// What action dimension `i` is measured from: the raw follower state's value where the
+    /// dimension is relative, else 0.
+    fn reference(&self, i: usize, state_raw: &[f32]) -> f32 {
+        if self.action_relative.get(i).copied().unwrap_or(false) {
+            state_raw[i]
+        } else {
+            0.0
         }
     }
 
-    /// `x·std + mean` in place.
-    pub fn denormalize_action(&self, x: &mut [f32]) {
+    /// A raw leader action → the network's target, in place: `(x − ref − mean) / std`, where
+    /// `ref` is the raw follower state the chunk answers (relative dimensions) or 0.
+    pub fn normalize_action(&self, x: &mut [f32], state_raw: &[f32]) {
         for (i, v) in x.iter_mut().enumerate() {
-            *v = *v * self.action_std[i] + self.action_mean[i];
+            *v = (*v - self.reference(i, state_raw) - self.action_mean[i]) / self.action_std[i];
+        }
+    }
+
+    /// The network's output → a raw leader action, in place: `x·std + mean + ref`.
+    pub fn denormalize_action(&self, x: &mut [f32], state_raw: &[f32]) {
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = *v * self.action_std[i] + self.action_mean[i] + self.reference(i, state_raw);
         }
     }
 }
@@ -296,8 +323,10 @@ pub struct Dataset {
 /// One sample, normalised.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
-    /// Follower state at t, `state_dim` values.
+    /// Follower state at t, `state_dim` values (normalised).
     pub state: Vec<f32>,
+    /// The same state, raw (what relative actions are measured from).
+    pub state_raw: Vec<f32>,
     /// Images at t: `cameras × 3 × H × W`, f32 in [0, 1] (channel-first).
     pub images: Vec<f32>,
     /// Index into [`Dataset::instructions`].
@@ -334,6 +363,16 @@ pub fn episode_files(path: &Path) -> Result<Vec<PathBuf>, BrainError> {
 impl Dataset {
     /// Loads every recording under `paths` (folders or files).
     pub fn load(paths: &[PathBuf], config: DatasetConfig) -> Result<Self, BrainError> {
+        Self::load_split(paths, &[], config)
+    }
+
+    /// Like [`Dataset::load`], but when `val_paths` is not empty its recordings are the
+    /// validation split and every recording of `paths` trains (`val_fraction` is not used).
+    pub fn load_split(
+        paths: &[PathBuf],
+        val_paths: &[PathBuf],
+        config: DatasetConfig,
+    ) -> Result<Self, BrainError> {
         if config.chunk == 0 {
             return Err(BrainError::Config("chunk must be at least 1".into()));
         }
@@ -344,12 +383,15 @@ impl Dataset {
             )));
         }
         let mut files = Vec::new();
-        for p in paths {
-            files.extend(episode_files(p)?);
+        for (list, held_out) in [(paths, false), (val_paths, true)] {
+            for p in list {
+                files.extend(episode_files(p)?.into_iter().map(|f| (f, held_out)));
+            }
         }
         let mut episodes: Vec<Arc<Episode>> = Vec::new();
+        let mut held_out = Vec::new();
         let mut skipped = Vec::new();
-        for f in files {
+        for (f, is_val) in files {
             let result = load_episode(&f).and_then(|e| match episodes.first() {
                 Some(first) if first.spec != e.spec || first.cameras != e.cameras || (first.width, first.height) != (e.width, e.height) => {
                     Err(BrainError::Dataset(format!(
@@ -369,7 +411,10 @@ impl Dataset {
                 _ => Ok(e),
             });
             match result {
-                Ok(e) => episodes.push(Arc::new(e)),
+                Ok(e) => {
+                    episodes.push(Arc::new(e));
+                    held_out.push(is_val);
+                }
                 Err(e) if config.bad_files == BadFiles::Skip => {
                     tracing::warn!("skipping {}: {e}", f.display());
                     skipped.push((f, e.to_string()));
@@ -393,9 +438,10 @@ impl Dataset {
         instructions.sort();
         instructions.dedup();
 
-        // Split by episode, per instruction.
-        let mut val_episode = vec![false; episodes.len()];
-        for instr in &instructions {
+        // Split by episode: the given validation recordings, or per instruction by fraction.
+        let mut val_episode = held_out;
+        let by_fraction = val_paths.is_empty();
+        for instr in instructions.iter().filter(|_| by_fraction) {
             let mine: Vec<usize> = (0..episodes.len())
                 .filter(|&i| &episodes[i].instruction == instr)
                 .collect();
@@ -444,7 +490,7 @@ impl Dataset {
                 "no training sequences (every episode was held out?)".into(),
             ));
         }
-        let norm = normalization(&episodes, &train, config.std_floor);
+        let norm = normalization(&episodes, &train, &config);
         Ok(Self {
             spec,
             episodes,
@@ -539,7 +585,8 @@ impl Dataset {
         let d = self.state_dim();
         let r = e.ticks_per_frame;
         let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
-        let mut state = e.follower[tick(t) * d..(tick(t) + 1) * d].to_vec();
+        let state_raw = e.follower[tick(t) * d..(tick(t) + 1) * d].to_vec();
+        let mut state = state_raw.clone();
         self.norm.normalize_state(&mut state);
         let chunk = self.config.chunk;
         let mut actions = Vec::with_capacity(chunk * d);
@@ -551,12 +598,13 @@ impl Dataset {
                 (seq.len - 1, 1.0)
             };
             let mut a = e.leader[tick(kk) * d..(tick(kk) + 1) * d].to_vec();
-            self.norm.normalize_action(&mut a);
+            self.norm.normalize_action(&mut a, &state_raw);
             actions.extend_from_slice(&a);
             action_pad.push(pad);
         }
         Sample {
             state,
+            state_raw,
             images: images_chw(e, t),
             instruction: seq.instruction,
             actions,
@@ -587,36 +635,82 @@ pub fn rgb8_to_chw(rgb: &[u8], out: &mut [f32]) {
     }
 }
 
-fn normalization(episodes: &[Arc<Episode>], train: &[Sequence], floor: f32) -> Normalization {
-    let d = episodes[0].state_dim();
-    let stats = |pick: &dyn Fn(&Episode) -> &[f32]| {
-        let (mut sum, mut sq, mut n) = (vec![0.0_f64; d], vec![0.0_f64; d], 0.0_f64);
-        for s in train {
-            let e = &episodes[s.episode];
-            let data = pick(e);
-            for k in 0..s.len {
-                let tick = (k * e.ticks_per_frame + s.phase).min(e.ticks() - 1);
-                for i in 0..d {
-                    let v = f64::from(data[tick * d + i]);
-                    sum[i] += v;
-                    sq[i] += v * v;
-                }
-                n += 1.0;
-            }
+/// Accumulates per-dimension sums for a mean and a floored standard deviation.
+struct Moments {
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+    n: f64,
+}
+
+impl Moments {
+    fn new(d: usize) -> Self {
+        Self {
+            sum: vec![0.0; d],
+            sq: vec![0.0; d],
+            n: 0.0,
         }
-        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-        let std: Vec<f32> = (0..d)
-            .map(|i| ((sq[i] / n - (sum[i] / n).powi(2)).max(0.0).sqrt() as f32).max(floor))
+    }
+
+    fn add(&mut self, x: impl Iterator<Item = f64>) {
+        for (i, v) in x.enumerate() {
+            self.sum[i] += v;
+            self.sq[i] += v * v;
+        }
+        self.n += 1.0;
+    }
+
+    fn mean_std(&self, floor: f32) -> (Vec<f32>, Vec<f32>) {
+        let n = self.n.max(1.0);
+        let mean = self.sum.iter().map(|s| (s / n) as f32).collect();
+        let std = self
+            .sum
+            .iter()
+            .zip(&self.sq)
+            .map(|(s, q)| ((q / n - (s / n).powi(2)).max(0.0).sqrt() as f32).max(floor))
             .collect();
         (mean, std)
-    };
-    let (state_mean, state_std) = stats(&|e| &e.follower);
-    let (action_mean, action_std) = stats(&|e| &e.leader);
+    }
+}
+
+/// Statistics of the training split: the follower state over every step, the action over
+/// every (step, chunk offset) pair — relative to the step's follower state where the config
+/// asks for relative actions — exactly as [`Dataset::sample_at`] will present them.
+fn normalization(
+    episodes: &[Arc<Episode>],
+    train: &[Sequence],
+    config: &DatasetConfig,
+) -> Normalization {
+    let d = episodes[0].state_dim();
+    let dof = episodes[0].spec.dof();
+    let action_relative: Vec<bool> = (0..d)
+        .map(|i| config.relative_actions && i < 2 * dof)
+        .collect();
+    let (mut state, mut action) = (Moments::new(d), Moments::new(d));
+    for s in train {
+        let e = &episodes[s.episode];
+        let tick = |k: usize| (k * e.ticks_per_frame + s.phase).min(e.ticks() - 1);
+        for t in 0..s.len {
+            let obs = &e.follower[tick(t) * d..(tick(t) + 1) * d];
+            state.add(obs.iter().map(|&v| f64::from(v)));
+            for k in t..(t + config.chunk).min(s.len) {
+                let a = &e.leader[tick(k) * d..(tick(k) + 1) * d];
+                action.add(
+                    a.iter()
+                        .zip(obs)
+                        .zip(&action_relative)
+                        .map(|((&a, &o), &rel)| f64::from(if rel { a - o } else { a })),
+                );
+            }
+        }
+    }
+    let (state_mean, state_std) = state.mean_std(config.std_floor);
+    let (action_mean, action_std) = action.mean_std(config.std_floor);
     Normalization {
         state_mean,
         state_std,
         action_mean,
         action_std,
+        action_relative,
     }
 }
 
@@ -796,9 +890,20 @@ pub(crate) mod tests {
         assert!(s.images.iter().all(|v| (v - 7.0 / 255.0).abs() < 1e-6));
         assert_eq!(s.images.len(), 2 * 3 * 6 * 8);
         // Actions: leader θ0 at ticks 73, 83, 93, 103 (+0.5).
+        // Angles and velocities are targets relative to the observed follower (θ0 = 73):
+        // the first step's normalised θ0 is the leader's 0.5 lead.
+        assert_eq!(
+            ds.norm.action_relative,
+            (0..15).map(|i| i < 10).collect::<Vec<_>>()
+        );
+        let lead = s.actions[0] * ds.norm.action_std[0] + ds.norm.action_mean[0];
+        assert!((lead - 0.5).abs() < 1e-3, "{lead}");
+        // Torques stay absolute: the leader's effort 0.005.
+        let tau = s.actions[10] * ds.norm.action_std[10] + ds.norm.action_mean[10];
+        assert!((tau - 0.005).abs() < 1e-6, "{tau}");
         let mut a = s.actions.clone();
         for step in a.chunks_mut(15) {
-            ds.norm.denormalize_action(step);
+            ds.norm.denormalize_action(step, &s.state_raw);
         }
         for (k, step) in a.chunks(15).enumerate() {
             assert!(
@@ -808,6 +913,21 @@ pub(crate) mod tests {
             );
         }
         assert_eq!(s.action_pad, vec![0.0; 4]);
+        // Absolute actions (the option): the target is the leader's own value.
+        let abs = Dataset::load(
+            std::slice::from_ref(&d),
+            DatasetConfig {
+                relative_actions: false,
+                chunk: 4,
+                val_fraction: 0.0,
+                ..DatasetConfig::default()
+            },
+        )
+        .expect("load");
+        let s_abs = abs.sample_at(&abs.train[3], 7);
+        let mut first = s_abs.actions[..15].to_vec();
+        abs.norm.denormalize_action(&mut first, &[1e6; 15]);
+        assert!((first[0] - 73.5).abs() < 1e-3, "{}", first[0]);
         // The chunk runs past the end: padded and marked.
         let last = ds.sample_at(seq, 28);
         assert_eq!(last.action_pad, vec![0.0, 0.0, 1.0, 1.0]);
@@ -869,6 +989,29 @@ pub(crate) mod tests {
         );
         // A constant dimension gets the floor, not zero.
         assert_eq!(ds.norm.state_std[5], 0.01);
+        // Given validation recordings, those are the validation split and all of --data trains.
+        let v = dir("split-val");
+        write_episode(
+            &v.join("held.mcap"),
+            "softly grasp the cup",
+            100,
+            5000.0,
+            true,
+        );
+        let ds = Dataset::load_split(
+            std::slice::from_ref(&d),
+            std::slice::from_ref(&v),
+            DatasetConfig::default(),
+        )
+        .expect("load");
+        let val_eps: std::collections::BTreeSet<usize> = ds.val.iter().map(|s| s.episode).collect();
+        assert_eq!(val_eps.len(), 1);
+        let held = ds.val[0].episode;
+        assert!(ds.episodes[held].path.ends_with("held.mcap"));
+        let train_eps: std::collections::BTreeSet<usize> =
+            ds.train.iter().map(|s| s.episode).collect();
+        assert_eq!(train_eps.len(), 6, "every --data recording trains");
+        std::fs::remove_dir_all(&v).ok();
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -124,6 +124,14 @@ enum Command {
         /// Override the chunk length (actions per prediction, at the camera rate) of the config.
         #[arg(long)]
         chunk: Option<usize>,
+        /// Validation recordings (folders or .mcap files, repeatable). Given: every --data
+        /// recording trains; otherwise a third of each instruction's recordings is held out.
+        #[arg(long)]
+        val_data: Vec<PathBuf>,
+        /// Predict absolute leader angles and velocities instead of the motion relative to the
+        /// observed follower (the default; measured to give far less flat chunks).
+        #[arg(long)]
+        absolute_actions: bool,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -265,6 +273,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             batch,
             lr,
             chunk,
+            val_data,
+            absolute_actions,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -294,9 +304,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 chunk: act.chunk,
                 dabi: !no_dabi,
                 bad_files,
+                relative_actions: !absolute_actions,
                 ..DatasetConfig::default()
             };
-            let ds = Dataset::load(&data, ds_cfg)?;
+            let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;
             for (p, why) in &ds.skipped {
                 eprintln!("skipped {}: {why}", p.display());
             }

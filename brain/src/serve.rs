@@ -147,6 +147,8 @@ pub struct Prepared {
     pub instruction: String,
     /// Normalised follower state `[θ, θ̇, τ]`, `state_dim` values.
     pub state: Vec<f32>,
+    /// The same state, raw (what relative actions are measured from).
+    pub state_raw: Vec<f32>,
     /// `cameras × 3 × H × W` f32 in `[0, 1]`.
     pub images: Vec<f32>,
     /// When the observation reached the brain (start of the Zenoh callback).
@@ -206,13 +208,14 @@ impl ObservationCheck {
         arrived: Instant,
     ) -> Result<Prepared, Rejection> {
         match self.inputs(&robot, obs) {
-            Ok((state, images)) => Ok(Prepared {
+            Ok((state_raw, state, images)) => Ok(Prepared {
                 robot,
                 stamp: obs.header.stamp,
                 seq: obs.seq,
                 sent_wall_ns: obs.sent_wall_ns,
                 instruction: obs.instruction.clone(),
                 state,
+                state_raw,
                 images,
                 arrived,
             }),
@@ -223,7 +226,13 @@ impl ObservationCheck {
         }
     }
 
-    fn inputs(&self, robot: &RobotId, obs: &Observation) -> Result<(Vec<f32>, Vec<f32>), String> {
+    /// Raw state, normalised state and images of an observation.
+    #[allow(clippy::type_complexity)]
+    fn inputs(
+        &self,
+        robot: &RobotId,
+        obs: &Observation,
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>), String> {
         if obs.header.frame_id != robot.as_str() {
             return Err(format!(
                 "frame_id {:?} is not the robot of the key expression ({robot})",
@@ -268,6 +277,7 @@ impl ObservationCheck {
         if let Some(i) = state.iter().position(|v| !v.is_finite()) {
             return Err(format!("follower state value {i} is not finite"));
         }
+        let state_raw = state.clone();
         self.norm.normalize_state(&mut state);
         if obs.images.len() != self.cameras.len() {
             return Err(format!(
@@ -310,7 +320,7 @@ impl ObservationCheck {
             let plane = 3 * h * w;
             crate::dataset::rgb8_to_chw(&img.data, &mut images[c * plane..(c + 1) * plane]);
         }
-        Ok((state, images))
+        Ok((state_raw, state, images))
     }
 }
 
@@ -440,8 +450,10 @@ impl Model {
             .predict(&state, &images, language.as_ref())?;
         let (_, k, a) = out.dims3()?;
         let mut values: Vec<f32> = out.flatten_all()?.to_vec1()?;
-        for row in values.chunks_exact_mut(a) {
-            self.policy.meta.norm.denormalize_action(row);
+        for (chunk, p) in values.chunks_exact_mut(k * a).zip(&used) {
+            for row in chunk.chunks_exact_mut(a) {
+                self.policy.meta.norm.denormalize_action(row, &p.state_raw);
+            }
         }
         let dof = self.joint_names.len();
         let model_s = start.elapsed().as_secs_f64();
@@ -987,6 +999,8 @@ mod tests {
                 state_std: vec![2.0; d],
                 action_mean: (0..d).map(|i| -0.05 * i as f32).collect(),
                 action_std: vec![3.0; d],
+                // Angles and velocities relative to the follower, torques absolute.
+                action_relative: (0..d).map(|i| i < 2 * d / 3).collect(),
             },
             encoder: identity,
             spec,
@@ -1141,13 +1155,26 @@ mod tests {
             .to_vec1()
             .unwrap();
         let dof = 5;
+        let obs = observation("cell-1", 1, "");
+        let follower: Vec<f64> = [
+            &obs.follower.position,
+            &obs.follower.velocity,
+            &obs.follower.effort,
+        ]
+        .into_iter()
+        .flatten()
+        .copied()
+        .collect();
+        assert!(follower.iter().any(|v| v.abs() > 1e-3), "a state to add");
         for step in 0..4 {
             for j in 0..dof {
                 let want = |part: usize| {
                     let i = part * dof + j;
+                    // Angles and velocities are predicted relative to the observed follower.
+                    let reference = if part < 2 { follower[i] } else { 0.0 };
                     f64::from(
                         raw[step * d + i] * meta.norm.action_std[i] + meta.norm.action_mean[i],
-                    )
+                    ) + reference
                 };
                 assert!((chunk.angle[step * dof + j] - want(0)).abs() < 1e-5);
                 assert!((chunk.velocity[step * dof + j] - want(1)).abs() < 1e-5);
@@ -1155,7 +1182,6 @@ mod tests {
             }
         }
         // And the state was normalised with the checkpoint's statistics.
-        let obs = observation("cell-1", 1, "");
         let s0 =
             (obs.follower.position[0] as f32 - meta.norm.state_mean[0]) / meta.norm.state_std[0];
         assert!((p.state[0] - s0).abs() < 1e-6);

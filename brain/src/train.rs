@@ -157,7 +157,7 @@ pub fn trace(
             for (k, (&t, s)) in part.iter().zip(&samples).enumerate() {
                 let row = |src: &[f32], i: usize| {
                     let mut v = src[i * d..(i + 1) * d].to_vec();
-                    ds.norm.denormalize_action(&mut v);
+                    ds.norm.denormalize_action(&mut v, &s.state_raw);
                     v
                 };
                 let p = &pred[k * chunk * d..(k + 1) * chunk * d];
@@ -429,9 +429,9 @@ pub fn instruction_sensitivity(
     let d = ds.state_dim();
     let dof = ds.spec.dof();
     let grippers = ds.spec.gripper_indices();
-    let grip = |a: &[f32]| -> f32 {
+    let grip = |a: &[f32], state_raw: &[f32]| -> f32 {
         let mut v = a.to_vec();
-        norm.denormalize_action(&mut v);
+        norm.denormalize_action(&mut v, state_raw);
         grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
     };
     let chunk = ds.config.chunk;
@@ -442,7 +442,8 @@ pub fn instruction_sensitivity(
         .filter(|&i| {
             let s = ds.sample(val, i);
             let last = &s.actions[(chunk - 1) * d..chunk * d];
-            s.action_pad[chunk - 1] == 0.0 && grip(last) - grip(&s.actions[..d]) > 0.01
+            s.action_pad[chunk - 1] == 0.0
+                && grip(last, &s.state_raw) - grip(&s.actions[..d], &s.state_raw) > 0.01
         })
         .collect();
     let n = max_samples.min(onset.len());
@@ -460,8 +461,8 @@ pub fn instruction_sensitivity(
                 .predict(&batch.state, &batch.images, batch.language.as_ref())?
                 .flatten_all()?
                 .to_vec1()?;
-            for p in pred.chunks(chunk * d) {
-                sum += f64::from(grip(&p[(chunk - 1) * d..]));
+            for (p, s) in pred.chunks(chunk * d).zip(&samples) {
+                sum += f64::from(grip(&p[(chunk - 1) * d..], &s.state_raw));
                 count += 1;
             }
         }
