@@ -271,6 +271,7 @@ pub fn demo_checkpoint(dir: &Path) -> Result<(), BrainError> {
             action_mean: vec![0.0; d],
             action_std: vec![1.0; d],
             action_relative: Vec::new(),
+            language_mean: Vec::new(),
         },
         encoder,
         cameras: spec.cameras.clone(),

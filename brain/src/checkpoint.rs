@@ -87,6 +87,15 @@ impl CheckpointMeta {
                 self.norm.action_relative.len()
             ));
         }
+        if !self.norm.language_mean.is_empty()
+            && self.norm.language_mean.len() != self.act.language_dim
+        {
+            return bad(format!(
+                "normalisation language_mean has {} values, the language token takes {}",
+                self.norm.language_mean.len(),
+                self.act.language_dim
+            ));
+        }
         if self.encoder.dim != self.act.language_dim {
             return bad(format!(
                 "encoder {} gives {}-dim embeddings but the model's language token takes {}",
@@ -247,6 +256,7 @@ mod tests {
                 action_mean: vec![0.0; d],
                 action_std: vec![1.0; d],
                 action_relative: Vec::new(),
+                language_mean: Vec::new(),
             },
             encoder,
             spec,

@@ -102,6 +102,11 @@ pub struct Normalization {
     /// Empty (checkpoints written before relative actions): all absolute.
     #[serde(default)]
     pub action_relative: Vec<bool>,
+    /// Mean text embedding of the training instructions, subtracted from every embedding
+    /// before the policy sees it ([`crate::text::EmbeddingCache::set_center`]). Empty: none
+    /// (no language, or checkpoints written before centring).
+    #[serde(default)]
+    pub language_mean: Vec<f32>,
 }
 
 impl Normalization {
@@ -711,6 +716,7 @@ fn normalization(
         action_mean,
         action_std,
         action_relative,
+        language_mean: Vec::new(),
     }
 }
 

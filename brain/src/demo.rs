@@ -5,7 +5,8 @@
 //! save a Rerun recording of one trial (`bilat-dash replay --save`).
 //!
 //! ```text
-//! <out>/demos/*.mcap              the demonstrations
+//! <out>/demos/*.mcap              the demonstrations (trained on)
+//! <out>/demos-val/*.mcap          one more pair, on the next seed (validation only)
 //! <out>/models/<encoder>/         checkpoints (+ demo-train.txt: the command that made it)
 //! <out>/eval/                     report.json, <encoder>/runs/*.mcap, figures, logs
 //! <out>/replay.rrd                one trial in Rerun (`rerun <out>/replay.rrd`)
@@ -198,9 +199,10 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     let edge = procs::sibling("bilat-edge")?;
     let out = &cfg.out;
     let demos = out.join("demos");
+    let demos_val = out.join("demos-val");
     let models_root = out.join("models");
     let logs = out.join("logs");
-    for d in [&demos, &models_root, &logs] {
+    for d in [&demos, &demos_val, &models_root, &logs] {
         create_dir(d)?;
     }
 
@@ -209,83 +211,32 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         1,
         &format!(
             "collecting {n} × {SOFT:?} and {n} × {STRONG:?} demonstrations (bilat-edge collect) \
-             into {}",
+             into {}, and one more pair to validate on into {}",
             demos.display(),
+            demos_val.display(),
             n = cfg.demos
         ),
     );
-    let folder = evaluate::read_folder(&demos).unwrap_or_default();
-    // The seeds of this configuration (both instructions, see below). Recordings of another
-    // configuration (other seeds or --demos) would silently join the training data: the folder
-    // is the demo's own, so they go.
-    let demo_seeds = cfg.demo_seed..cfg.demo_seed + cfg.demos as u64;
-    let wanted = |r: &evaluate::EpisodeRecord| {
-        [SOFT, STRONG].contains(&r.instruction.as_str())
-            && demo_seeds.contains(&r.seed)
-            && r.mode == "teleop"
-    };
-    let stale: Vec<PathBuf> = folder
-        .records
-        .iter()
-        .filter(|r| !wanted(r))
-        .map(|r| r.path.clone())
-        .chain(folder.skipped.iter().map(|(p, _)| p.clone()))
-        .collect();
-    for p in &stale {
-        std::fs::remove_file(p).map_err(|error| BrainError::Io {
-            path: p.clone(),
-            error,
-        })?;
-    }
-    if !stale.is_empty() {
-        let n = format!(
-            "removed {} recording(s) of another demo configuration (or unreadable) from {}",
-            stale.len(),
-            demos.display()
-        );
-        clock.note(&n);
-        notes.push(n);
-    }
-    let existing: Vec<evaluate::EpisodeRecord> =
-        folder.records.into_iter().filter(|r| wanted(r)).collect();
     // Paired demonstrations: the same seeds (cup layouts) for both instructions, so that
     // nothing but the instruction tells a soft demonstration from a strong one. With distinct
     // seeds per instruction, each layout (visible in the images) identifies the instruction
     // and the policy learns the grip from the cup's position instead of the words (measured:
     // identical predicted grip for both instructions on the same observation).
-    for instruction in [SOFT, STRONG] {
-        let first = demo_seeds.start;
-        let have = demo_seeds
-            .clone()
-            .filter(|s| {
-                existing
-                    .iter()
-                    .any(|r| r.instruction == instruction && r.seed == *s && r.mode == "teleop")
-            })
-            .count();
-        if !cfg.fresh && have == cfg.demos {
-            let n = format!(
-                "reusing the {} {instruction:?} demonstrations in {} (--fresh to redo)",
-                cfg.demos,
-                demos.display()
-            );
-            clock.note(&n);
-            notes.push(n);
-            continue;
-        }
-        let mut cmd = Command::new(&edge);
-        cmd.arg("collect")
-            .args(["--task", "cup-stacking"])
-            .args(["--instruction", instruction])
-            .args(["--episodes", &cfg.demos.to_string()])
-            .args(["--seed", &first.to_string()])
-            .arg("--out")
-            .arg(&demos)
-            .args(["--no-zenoh", "--force"]);
-        clock.note(&procs::command_text(&cmd));
-        Proc::spawn_inherited("bilat-edge collect", &mut cmd)?
-            .wait(stop, Duration::from_secs(600 + 120 * cfg.demos as u64))?;
-    }
+    let demo_seeds = cfg.demo_seed..cfg.demo_seed + cfg.demos as u64;
+    let stale = collect_paired(
+        &edge,
+        &demos,
+        demo_seeds.clone(),
+        cfg,
+        &clock,
+        &mut notes,
+        stop,
+    )?;
+    // One more pair, on the next seed, only to validate on: every training layout stays in
+    // training (with 3 demonstrations, holding one out would leave the policy 2 layouts).
+    let val_seeds = demo_seeds.end..demo_seeds.end + 1;
+    let stale_val = collect_paired(&edge, &demos_val, val_seeds, cfg, &clock, &mut notes, stop)?;
+    let stale = stale + stale_val;
 
     // 2. Training.
     let encoders = if cfg.encoders.is_empty() {
@@ -321,7 +272,11 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     // (validation, checkpoints) are printed with the encoder's name; full logs beside the
     // checkpoints.
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
-    let data_id = fingerprint(&demos);
+    let data_id = format!(
+        "{}; validation {}",
+        fingerprint(&demos),
+        fingerprint(&demos_val)
+    );
     let mut pending = Vec::new();
     for enc in &encoders {
         let dir = models_root.join(enc.name());
@@ -329,6 +284,8 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         cmd.arg("train")
             .arg("--data")
             .arg(&demos)
+            .arg("--val-data")
+            .arg(&demos_val)
             .args(["--encoder", enc.name()])
             .arg("--out")
             .arg(&dir)
@@ -349,7 +306,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         let command = recipe.split("  # data: ").next().unwrap_or_default();
         let reusable = !cfg.fresh
             && std::fs::read_to_string(&marker)
-                .is_ok_and(|m| m.trim() == recipe || (stale.is_empty() && m.trim() == command))
+                .is_ok_and(|m| m.trim() == recipe || (stale == 0 && m.trim() == command))
             && crate::checkpoint::read_meta(&dir).is_ok();
         if reusable {
             let n = format!(
@@ -504,6 +461,85 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         notes,
         wall_s,
     })
+}
+
+/// Makes `folder` hold exactly one teleop demonstration of each instruction on every seed of
+/// `seeds` (collecting what is missing, reusing the rest unless `--fresh`); removes
+/// recordings of another configuration. Returns how many were removed.
+fn collect_paired(
+    edge: &Path,
+    folder: &Path,
+    seeds: std::ops::Range<u64>,
+    cfg: &DemoConfig,
+    clock: &Clock,
+    notes: &mut Vec<String>,
+    stop: &AtomicBool,
+) -> Result<usize, BrainError> {
+    let n = seeds.end - seeds.start;
+    let found = evaluate::read_folder(folder).unwrap_or_default();
+    // Recordings of another configuration (other seeds or --demos) would silently join the
+    // training data: the folder is the demo's own, so they go.
+    let wanted = |r: &evaluate::EpisodeRecord| {
+        [SOFT, STRONG].contains(&r.instruction.as_str())
+            && seeds.contains(&r.seed)
+            && r.mode == "teleop"
+    };
+    let stale: Vec<PathBuf> = found
+        .records
+        .iter()
+        .filter(|r| !wanted(r))
+        .map(|r| r.path.clone())
+        .chain(found.skipped.iter().map(|(p, _)| p.clone()))
+        .collect();
+    for p in &stale {
+        std::fs::remove_file(p).map_err(|error| BrainError::Io {
+            path: p.clone(),
+            error,
+        })?;
+    }
+    if !stale.is_empty() {
+        let m = format!(
+            "removed {} recording(s) of another demo configuration (or unreadable) from {}",
+            stale.len(),
+            folder.display()
+        );
+        clock.note(&m);
+        notes.push(m);
+    }
+    let existing: Vec<evaluate::EpisodeRecord> =
+        found.records.into_iter().filter(|r| wanted(r)).collect();
+    for instruction in [SOFT, STRONG] {
+        let have = seeds
+            .clone()
+            .filter(|s| {
+                existing
+                    .iter()
+                    .any(|r| r.instruction == instruction && r.seed == *s)
+            })
+            .count();
+        if !cfg.fresh && have as u64 == n {
+            let m = format!(
+                "reusing the {n} {instruction:?} demonstration(s) in {} (--fresh to redo)",
+                folder.display()
+            );
+            clock.note(&m);
+            notes.push(m);
+            continue;
+        }
+        let mut cmd = Command::new(edge);
+        cmd.arg("collect")
+            .args(["--task", "cup-stacking"])
+            .args(["--instruction", instruction])
+            .args(["--episodes", &n.to_string()])
+            .args(["--seed", &seeds.start.to_string()])
+            .arg("--out")
+            .arg(folder)
+            .args(["--no-zenoh", "--force"]);
+        clock.note(&procs::command_text(&cmd));
+        Proc::spawn_inherited("bilat-edge collect", &mut cmd)?
+            .wait(stop, Duration::from_secs(600 + 120 * n))?;
+    }
+    Ok(stale.len())
 }
 
 /// The `*.mcap` files of `dir` with their sizes, sorted: which demonstrations a model saw.

@@ -113,7 +113,7 @@ enum Command {
         beta: Option<f64>,
         /// Share of each batch drawn from grip transitions (where the grip force starts or
         /// ends: the moments the instruction decides); the rest is drawn uniformly. 0 = uniform.
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.5)]
         transition_fraction: f64,
         /// Override the batch size of the config.
         #[arg(long)]
@@ -132,6 +132,14 @@ enum Command {
         /// observed follower (the default; measured to give far less flat chunks).
         #[arg(long)]
         absolute_actions: bool,
+        /// Noise (σ, normalised units) added to the observed follower velocities in training,
+        /// so the policy cannot just continue the current speed (0 = none).
+        #[arg(long, default_value_t = 0.0)]
+        velocity_noise: f32,
+        /// Noise (σ, normalised units) added to the observed follower torques in training, so
+        /// the grip force comes from the instruction rather than from reading itself back.
+        #[arg(long, default_value_t = 0.0)]
+        torque_noise: f32,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -275,6 +283,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             chunk,
             val_data,
             absolute_actions,
+            velocity_noise,
+            torque_noise,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -346,6 +356,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 resume,
                 backbone_weights,
                 transition_fraction,
+                velocity_noise,
+                torque_noise,
                 ..TrainConfig::default()
             };
             let bar = ProgressBar::new(steps);

@@ -73,7 +73,8 @@ pub enum ServeError {
 }
 
 /// Loads the text encoder a checkpoint was trained with, as recorded in its metadata (kind,
-/// prompt template), from `encoder_dir` or the Hugging Face cache, and refuses any other.
+/// prompt template), from `encoder_dir` or the Hugging Face cache, and refuses any other. The
+/// cache centres embeddings on the checkpoint's training-instruction mean, as in training.
 pub fn encoder_for(
     meta: &CheckpointMeta,
     encoder_dir: Option<PathBuf>,
@@ -90,7 +91,9 @@ pub fn encoder_for(
         .clone_from(&meta.encoder.prompt_template);
     let enc = text::load(&cfg)?;
     meta.check_encoder(enc.identity())?;
-    Ok(EmbeddingCache::new(enc))
+    let mut cache = EmbeddingCache::new(enc);
+    cache.set_center(meta.norm.language_mean.clone())?;
+    Ok(cache)
 }
 
 /// `<checkpoint folder name>@<first 8 hex digits of the SHA-256 of model.safetensors>`.
@@ -1001,6 +1004,7 @@ mod tests {
                 action_std: vec![3.0; d],
                 // Angles and velocities relative to the follower, torques absolute.
                 action_relative: (0..d).map(|i| i < 2 * d / 3).collect(),
+                language_mean: Vec::new(),
             },
             encoder: identity,
             spec,

@@ -40,10 +40,24 @@ pub struct TrainConfig {
     pub backbone_weights: Option<std::path::PathBuf>,
     /// Share of each batch drawn from the grip transitions
     /// ([`Dataset::grip_transitions`]: the chunk changes the gripper torque by more than
-    /// 0.01 N·m) instead of uniformly; 0 = uniform. Default 0: measured on 3 + 3
-    /// demonstrations, 0.25 did not make an 800-step run listen to the language more and raised
-    /// the validation loss; the knob stays for experiments.
+    /// 0.01 N·m) instead of uniformly; 0 = uniform. Default 0.5: these few per cent of the
+    /// data are the only samples where the instruction decides the target (afterwards the
+    /// follower's torque shows the grip). Measured (2 + 2 paired demonstrations, 3000 steps,
+    /// relative actions): at 0 the predicted onset grip was the same for both instructions
+    /// (0.0126 / 0.0126 N·m), at 0.5 it separated (0.0134 / 0.0349), with end-of-chunk angle
+    /// errors 0.009–0.033 rad instead of 0.013–0.040.
     pub transition_fraction: f64,
+    /// Standard deviation (normalised units) of Gaussian noise added to the follower
+    /// *velocities* of each training observation; the targets stay those of the true state.
+    /// With relative actions a policy can otherwise learn "keep the current speed" (the
+    /// copycat shortcut), which in closed loop never starts a motion from rest and runs away
+    /// once moving. 0 = none.
+    pub velocity_noise: f32,
+    /// The same for the follower *torques*: the force a policy reads back from its own
+    /// follower can otherwise carry itself (predict the torque it observes, plus a little),
+    /// so the grip force drifts; with noise the force level has to come from the
+    /// instruction and the phase of the task. 0 = none.
+    pub torque_noise: f32,
 }
 
 impl Default for TrainConfig {
@@ -56,8 +70,22 @@ impl Default for TrainConfig {
             seed: 0,
             resume: false,
             backbone_weights: None,
-            transition_fraction: 0.0,
+            transition_fraction: 0.5,
+            velocity_noise: 0.0,
+            torque_noise: 0.0,
         }
+    }
+}
+
+/// Adds N(0, σ²) to the values of a normalised state (Box–Muller).
+fn perturb(values: &mut [f32], sigma: f32, rng: &mut impl rand::Rng) {
+    if sigma <= 0.0 {
+        return;
+    }
+    for v in values {
+        let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
+        let u2: f32 = rng.random();
+        *v += sigma * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
     }
 }
 
@@ -252,6 +280,25 @@ pub fn validate(
     Ok(Some((sum / count.max(1.0)) as f32))
 }
 
+/// The mean raw embedding of the instructions in the training split, each counted once
+/// (empty without language). Clears any center the cache had.
+fn language_mean(ds: &Dataset, cache: &mut EmbeddingCache) -> Result<Vec<f32>, BrainError> {
+    if cache.dim() == 0 {
+        return Ok(Vec::new());
+    }
+    cache.set_center(Vec::new())?;
+    let mut used: Vec<usize> = ds.split(false).iter().map(|s| s.instruction).collect();
+    used.sort_unstable();
+    used.dedup();
+    let mut mean = vec![0.0_f32; cache.dim()];
+    for &i in &used {
+        for (m, v) in mean.iter_mut().zip(cache.get(&ds.instructions[i])?) {
+            *m += v / used.len() as f32;
+        }
+    }
+    Ok(mean)
+}
+
 /// Trains (or resumes) a policy into `out`.
 pub fn train(
     ds: &Dataset,
@@ -277,10 +324,13 @@ pub fn train(
     act.chunk = ds.config.chunk;
     (act.image_height, act.image_width) = ds.image_size();
     act.validate()?;
+    let mut norm = ds.norm.clone();
+    norm.language_mean = language_mean(ds, cache)?;
+    cache.set_center(norm.language_mean.clone())?;
     let mut meta = CheckpointMeta {
         format_version: FORMAT_VERSION,
         act: act.clone(),
-        norm: ds.norm.clone(),
+        norm,
         encoder: cache.identity().clone(),
         spec: ds.spec.clone(),
         cameras: ds.episodes[0].cameras.clone(),
@@ -371,6 +421,11 @@ pub fn train(
             }
             samples.push(ds.sample(false, order[cursor]));
             cursor += 1;
+        }
+        let dof = ds.spec.dof();
+        for s in &mut samples {
+            perturb(&mut s.state[dof..2 * dof], cfg.velocity_noise, &mut rng);
+            perturb(&mut s.state[2 * dof..], cfg.torque_noise, &mut rng);
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
         let loss = model.loss(&batch, true)?;
@@ -469,4 +524,25 @@ pub fn instruction_sensitivity(
         out.push((instr.clone(), (sum / count.max(1) as f64) as f32, count));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::perturb;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn perturbation_noise_has_the_asked_spread_and_zero_means_none() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut x = vec![1.0_f32; 20_000];
+        perturb(&mut x, 0.0, &mut rng);
+        assert!(x.iter().all(|&v| v == 1.0));
+        perturb(&mut x, 0.5, &mut rng);
+        let n = x.len() as f32;
+        let mean = x.iter().sum::<f32>() / n;
+        let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n).sqrt();
+        assert!((mean - 1.0).abs() < 0.02, "mean {mean}");
+        assert!((sd - 0.5).abs() < 0.02, "sd {sd}");
+    }
 }

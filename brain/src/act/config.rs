@@ -125,10 +125,18 @@ impl ActConfig {
     /// The CPU demo configuration (the default): the paper's architecture, narrowed so that the
     /// demo trains in minutes on 2 cores. Width 128 with 2 heads (64 per head), 2 encoder,
     /// 2 decoder and 2 CVAE layers, feed-forward 256, chunk 20 (0.2 s at 100 Hz), latent 16,
-    /// β 10, lr 3e-4 (higher than the paper's because the model is small and trained from
+    /// β 1000, lr 3e-4 (higher than the paper's because the model is small and trained from
     /// scratch; measured on 3 + 3 paired demonstrations after 1000 steps, in an experiment with
     /// a zero decoder input: validation L1 0.19 and chunks that begin to follow the motion,
-    /// against 0.32 and flat chunks at 1e-4), weight decay 1e-4, dropout 0.1, batch 8. The backbone is `Narrow [16, 32, 64]`
+    /// against 0.32 and flat chunks at 1e-4), weight decay 1e-4, dropout 0.1, batch 8.
+    ///
+    /// β is 100× the paper's because at β 10 the CVAE latent — which sees the recorded chunk,
+    /// grip force included — carries the instruction's force level in training, so the decoder
+    /// has no reason to read the language token, and at inference (z = 0) both instructions get
+    /// the same grip. Measured (2 + 2 paired demonstrations, grip-transition share 0.5, 3000
+    /// steps, held-out onsets): predicted grip 0.0134 / 0.0349 N·m soft / strong at β 10 in one
+    /// run and 0.0216 / 0.0216 in another; 0.0144 / 0.0643 at β 1000, with lower validation
+    /// L1. The backbone is `Narrow [16, 32, 64]`
     /// on 64×64 images: stride 16, so each camera gives 4×4 = 16 image tokens; the language
     /// token is one of only a few dozen tokens and so keeps a large share of the attention.
     pub fn cpu() -> Self {
@@ -141,7 +149,7 @@ impl ActConfig {
             feedforward: 256,
             chunk: 20,
             latent: 16,
-            beta: 10.0,
+            beta: 1000.0,
             lr: 3e-4,
             weight_decay: 1e-4,
             dropout: 0.1,

@@ -6,10 +6,12 @@ use super::{EncoderIdentity, TextEncoder};
 use crate::BrainError;
 
 /// Wraps an encoder so each distinct text is embedded once; later calls return the stored
-/// vector.
+/// vector — minus the *center* when one is set (the mean embedding of the instructions a
+/// policy was trained on, see [`EmbeddingCache::set_center`]).
 pub struct EmbeddingCache {
     encoder: Box<dyn TextEncoder>,
     cache: HashMap<String, Vec<f32>>,
+    center: Vec<f32>,
 }
 
 impl EmbeddingCache {
@@ -19,7 +21,42 @@ impl EmbeddingCache {
         Self {
             encoder: enc,
             cache: HashMap::new(),
+            center: Vec::new(),
         }
+    }
+
+    /// From now on every embedding is returned minus `center` (empty: unchanged). Sentence
+    /// encoders put instructions that differ in one word close together (MiniLM: cosine 0.88
+    /// for "softly" vs "strongly grasp the cup"), so most of the language token would be the
+    /// part they share; centred on the training instructions' mean, what is left is what
+    /// tells them apart. Clears the stored embeddings.
+    ///
+    /// # Errors
+    /// A center whose length is not the encoder's dimension.
+    pub fn set_center(&mut self, center: Vec<f32>) -> Result<(), BrainError> {
+        if !center.is_empty() && center.len() != self.dim() {
+            return Err(BrainError::Encoder(format!(
+                "language center has {} values, {} embeds into {}",
+                center.len(),
+                self.encoder.identity().name,
+                self.dim()
+            )));
+        }
+        self.center = center;
+        self.cache.clear();
+        Ok(())
+    }
+
+    /// The center subtracted from every embedding (empty: none).
+    pub fn center(&self) -> &[f32] {
+        &self.center
+    }
+
+    fn centred(&self, mut v: Vec<f32>) -> Vec<f32> {
+        for (x, c) in v.iter_mut().zip(&self.center) {
+            *x -= c;
+        }
+        v
     }
 
     /// The embedding of `text` (computed on first use).
@@ -35,6 +72,7 @@ impl EmbeddingCache {
                     self.encoder.identity().name
                 ))
             })?;
+            let e = self.centred(e);
             self.cache.insert(text.to_owned(), e);
         }
         Ok(self.cache.get(text).map_or(&[][..], Vec::as_slice))
@@ -65,6 +103,7 @@ impl EmbeddingCache {
             )));
         }
         for (t, v) in todo.into_iter().zip(vs) {
+            let v = self.centred(v);
             self.cache.insert(t.to_owned(), v);
         }
         Ok(())

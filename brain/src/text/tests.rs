@@ -393,3 +393,27 @@ fn text_kind_names_round_trip() {
     );
     assert_eq!(EncoderKind::from_identity_name("gpt"), None);
 }
+
+#[test]
+fn a_centred_cache_returns_embeddings_minus_the_center() {
+    let mut raw = EmbeddingCache::new(load(&EncoderConfig::default()).expect("hashed"));
+    let (a, b) = ("softly grasp the cup", "strongly grasp the cup");
+    let ea = raw.get(a).expect("embed").to_vec();
+    let eb = raw.get(b).expect("embed").to_vec();
+    let mean: Vec<f32> = ea.iter().zip(&eb).map(|(x, y)| (x + y) / 2.0).collect();
+    let mut c = EmbeddingCache::new(load(&EncoderConfig::default()).expect("hashed"));
+    c.get(a).expect("embed"); // stored before the center is set: must not survive it
+    c.set_center(mean.clone()).expect("right length");
+    assert_eq!(c.center(), &mean[..]);
+    let ca = c.get(a).expect("embed").to_vec();
+    c.prefetch(&[b]).expect("prefetch");
+    let cb = c.get(b).expect("embed").to_vec();
+    for i in 0..ca.len() {
+        assert!((ca[i] - (ea[i] - mean[i])).abs() < 1e-7);
+        // Two instructions: centred, they point in opposite directions.
+        assert!((ca[i] + cb[i]).abs() < 1e-6);
+    }
+    assert!(c.set_center(vec![0.0; 3]).is_err(), "wrong length refused");
+    c.set_center(Vec::new()).expect("none");
+    assert_eq!(c.get(a).expect("embed"), &ea[..]);
+}
