@@ -124,7 +124,9 @@ impl ActConfig {
 
     /// The CPU demo configuration (the default): the paper's architecture, narrowed so that the
     /// demo trains in minutes on 2 cores. Width 128 with 2 heads (64 per head), 2 encoder,
-    /// 2 decoder and 2 CVAE layers, feed-forward 256, chunk 20 (0.2 s at 100 Hz), latent 16,
+    /// 2 decoder and 2 CVAE layers, feed-forward 256, chunk 50 (0.5 s at 100 Hz: measured
+    /// against 20, the policy starts moving from rest in closed loop instead of stalling, and
+    /// separates the instructions' onset grip more, 0.017 / 0.096 N·m), latent 16,
     /// β 1000, lr 3e-4 (higher than the paper's because the model is small and trained from
     /// scratch; measured on 3 + 3 paired demonstrations after 1000 steps, in an experiment with
     /// a zero decoder input: validation L1 0.19 and chunks that begin to follow the motion,
@@ -147,7 +149,7 @@ impl ActConfig {
             decoder_layers: 2,
             cvae_layers: 2,
             feedforward: 256,
-            chunk: 20,
+            chunk: 50,
             latent: 16,
             beta: 1000.0,
             lr: 3e-4,
