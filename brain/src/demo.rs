@@ -112,6 +112,12 @@ impl Clock {
     fn note(&self, what: &str) {
         eprintln!("[{}]       {what}", elapsed(self.start.elapsed()));
     }
+
+    /// A note that also goes into the outcome's notes.
+    fn keep(&self, notes: &mut Vec<String>, what: String) {
+        self.note(&what);
+        notes.push(what);
+    }
 }
 
 fn elapsed(d: Duration) -> String {
@@ -242,8 +248,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     let encoders = if cfg.encoders.is_empty() {
         let (kinds, note) = default_encoders();
         if let Some(n) = note {
-            clock.note(&n);
-            notes.push(n);
+            clock.keep(&mut notes, n);
         }
         kinds
     } else {
@@ -313,8 +318,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
                 "reusing {} (trained by the same command; --fresh to redo)",
                 dir.display()
             );
-            clock.note(&n);
-            notes.push(n);
+            clock.keep(&mut notes, n);
             continue;
         }
         std::fs::remove_file(&marker).ok();
@@ -414,8 +418,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             let n = "no replay.rrd: bilat-dash not found next to bilat-brain; build it with \
                      `cargo build --release`"
                 .to_owned();
-            clock.note(&n);
-            notes.push(n);
+            clock.keep(&mut notes, n);
             None
         }
         Some(dash) => match pick_trial(&report) {
@@ -445,8 +448,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
                     Err(BrainError::Interrupted) => return Err(BrainError::Interrupted),
                     Err(e) => {
                         let n = format!("no replay.rrd: {e}");
-                        clock.note(&n);
-                        notes.push(n);
+                        clock.keep(&mut notes, n);
                         None
                     }
                 }
@@ -503,8 +505,7 @@ fn collect_paired(
             stale.len(),
             folder.display()
         );
-        clock.note(&m);
-        notes.push(m);
+        clock.keep(notes, m);
     }
     let existing: Vec<evaluate::EpisodeRecord> =
         found.records.into_iter().filter(|r| wanted(r)).collect();
@@ -522,8 +523,7 @@ fn collect_paired(
                 "reusing the {n} {instruction:?} demonstration(s) in {} (--fresh to redo)",
                 folder.display()
             );
-            clock.note(&m);
-            notes.push(m);
+            clock.keep(notes, m);
             continue;
         }
         let mut cmd = Command::new(edge);
