@@ -315,6 +315,16 @@ pub fn train(
             cfg.transition_fraction
         )));
     }
+    for (name, v) in [
+        ("velocity noise", cfg.velocity_noise),
+        ("torque noise", cfg.torque_noise),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(BrainError::Config(format!(
+                "{name} {v} must be a standard deviation ≥ 0 (0 = none)"
+            )));
+        }
+    }
     let device = Device::Cpu;
     let mut act = act.clone();
     act.cameras = ds.cameras();
