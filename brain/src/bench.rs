@@ -61,6 +61,7 @@ pub fn measure(
     cfg: &ActConfig,
     infer_runs: usize,
     train_steps: usize,
+    workers: usize,
 ) -> Result<Figures, BrainError> {
     let dev = Device::Cpu;
     let varmap = VarMap::new();
@@ -70,7 +71,7 @@ pub fn measure(
         let x = batch(cfg, b, &dev)?;
         let run = || -> Result<f64, BrainError> {
             let t = Instant::now();
-            let y = model.predict(&x.state, &x.images, x.language.as_ref())?;
+            let y = model.predict_parallel(&x.state, &x.images, x.language.as_ref(), workers)?;
             let _ = y.sum_all()?.to_scalar::<f32>()?;
             Ok(t.elapsed().as_secs_f64() * 1e3)
         };
@@ -80,11 +81,12 @@ pub fn measure(
         let times: Result<Vec<f64>, BrainError> = (0..infer_runs).map(|_| run()).collect();
         *out = median(times?);
     }
+    let vars: Vec<candle_core::Var> = trainable_vars(&varmap)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect();
     let mut opt = AdamW::new(
-        trainable_vars(&varmap)
-            .into_iter()
-            .map(|(_, v)| v)
-            .collect(),
+        vars.clone(),
         ParamsAdamW {
             lr: cfg.lr,
             weight_decay: cfg.weight_decay,
@@ -95,8 +97,8 @@ pub fn measure(
     let mut times = Vec::new();
     for k in 0..=train_steps {
         let t = Instant::now();
-        let loss = model.loss(&x, true)?;
-        opt.backward_step(&loss.total)?;
+        let (_, grads) = model.loss_and_grads(&x, true, &vars, workers)?;
+        opt.step(&grads)?;
         if k > 0 {
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
@@ -161,10 +163,10 @@ pub fn default_torch_python() -> Option<PathBuf> {
 }
 
 /// `bilat-brain bench`.
-pub fn run(paper: bool, torch: Option<PathBuf>) -> Result<(), BrainError> {
+pub fn run(paper: bool, torch: Option<PathBuf>, workers: usize) -> Result<(), BrainError> {
     let torch = torch.or_else(default_torch_python);
     println!(
-        "bilat-brain bench (CPU, candle, {} threads)",
+        "bilat-brain bench (CPU, candle, {} threads per operation, batches split over {workers} workers)",
         candle_core::utils::get_num_threads()
     );
     let mut configs = vec![("cpu", demo_shapes(ActConfig::cpu()), 20, 6)];
@@ -173,7 +175,7 @@ pub fn run(paper: bool, torch: Option<PathBuf>) -> Result<(), BrainError> {
     }
     for (name, cfg, infer_runs, train_steps) in configs {
         cfg.validate()?;
-        let ours = measure(&cfg, infer_runs, train_steps)?;
+        let ours = measure(&cfg, infer_runs, train_steps, workers)?;
         println!(
             "  {name:<5} {}x{}x{} cameras: inference {:8.1} ms/chunk at batch 1, {:8.1} ms at batch 8; training {:7.1} ms/step = {:6.1} samples/s (batch {})",
             cfg.cameras,
@@ -574,6 +576,7 @@ pub fn run_serve(
     encoder_dir: Option<PathBuf>,
     robots: &[usize],
     seconds: f64,
+    workers: usize,
 ) -> Result<Vec<ServeRound>, crate::serve::ServeError> {
     use bilat_schemas::net::{NetArgs, open_session};
 
@@ -589,7 +592,7 @@ pub fn run_serve(
     let policy = crate::checkpoint::load(&dir, &Device::Cpu)?;
     let cache = encoder_for(&policy.meta, encoder_dir)?;
     let meta = policy.meta.clone();
-    let model = Model::new(policy, cache, DEFAULT_PERIOD_S)?;
+    let model = Model::new(policy, cache, DEFAULT_PERIOD_S)?.with_workers(workers);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map_err(|e| ServeError::Setup(format!("no free loopback port: {e}")))?

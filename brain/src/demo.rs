@@ -335,7 +335,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
                 break;
             };
             create_dir(&models_root)?;
-            cmd.env("RAYON_NUM_THREADS", threads.to_string());
+            cmd.arg("--workers").arg(threads.to_string());
             clock.note(&format!("[{name}] {}", procs::command_text(&cmd)));
             let log = models_root.join(format!("train-{name}.log"));
             let p = Proc::spawn_logged(

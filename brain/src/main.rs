@@ -24,6 +24,11 @@ mod cli_eval;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Threads a batch is split over (data parallelism: each part's forward and backward pass
+    /// on its own thread; candle itself runs one thread unless RAYON_NUM_THREADS says
+    /// otherwise). Default: the cores this process may use.
+    #[arg(long, global = true, value_parser = clap::value_parser!(u16).range(1..))]
+    workers: Option<u16>,
 }
 
 /// Named model configurations.
@@ -229,19 +234,40 @@ enum Command {
 
 /// candle asks for the thread count on every parallel operation, and without
 /// `RAYON_NUM_THREADS` that reads cgroup files each time (measured: about a third of the time
-/// of an inference at batch 1). Pin it once, from the real core count, unless the user set it.
+/// of an inference at batch 1). Pin it once, unless the user set it: to 1, because the
+/// parallelism of this binary is over the batch (`--workers`), which at these model sizes is
+/// faster than candle's per-operation threads (see `act::parallel`).
 #[allow(unsafe_code)] // the one place: setting an environment variable before any thread exists
 fn pin_thread_count() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        let n = std::thread::available_parallelism().map_or(1, usize::from);
         // SAFETY: called first thing in `main`, while this process has a single thread, so no
         // other thread can read the environment concurrently.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }
 }
 
+/// glibc's malloc returns freed memory at the top of a heap to the kernel once more than
+/// 128 KiB of it is free, so a training step, which frees and re-allocates the same tens of
+/// MiB of tensors every pass, pays page faults and page zeroing for much of it each time.
+/// Keep up to 1 GiB of freed memory in the process instead, and grow heaps 64 MiB at a time.
+/// Measured (`cpu` config, batch 8): 242 → 222 ms per training step with 1 worker, 139 → 124
+/// ms with 2. (Also fixing the `mmap` threshold at 32 MiB made it slower again: 140 ms.)
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[allow(unsafe_code)] // the one call into libc's allocator settings
+fn tune_allocator() {
+    // SAFETY: `mallopt` only changes allocator parameters; called first thing in `main`.
+    unsafe {
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn tune_allocator() {}
+
 fn main() -> ExitCode {
     pin_thread_count();
+    tune_allocator();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
@@ -258,6 +284,9 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    let workers = cli
+        .workers
+        .map_or_else(bilat_brain::act::default_workers, usize::from);
     match cli.command {
         // --- closed-loop evaluation and the demo (cli_eval.rs) ---
         Command::Evaluate(args) => cli_eval::evaluate(args),
@@ -358,6 +387,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 transition_fraction,
                 velocity_noise,
                 torque_noise,
+                workers,
                 ..TrainConfig::default()
             };
             let bar = ProgressBar::new(steps);
@@ -406,7 +436,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Bench { paper, torch } => Ok(bilat_brain::bench::run(paper, torch)?),
+        Command::Bench { paper, torch } => Ok(bilat_brain::bench::run(paper, torch, workers)?),
         Command::Serve {
             model,
             robots,
@@ -424,6 +454,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             period_s,
             encoder_dir,
             stats_every,
+            workers,
             &net,
         ),
         Command::BenchServe {
@@ -432,7 +463,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seconds,
             encoder_dir,
         } => {
-            bilat_brain::bench::run_serve(model, encoder_dir, &robots, seconds)?;
+            bilat_brain::bench::run_serve(model, encoder_dir, &robots, seconds, workers)?;
             Ok(())
         }
         Command::Encoders => {
@@ -499,7 +530,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             // Evaluate everything, normalised with the checkpoint's statistics.
             ds.norm = meta.norm.clone();
             std::mem::swap(&mut ds.train, &mut ds.val);
-            let l1 = train::validate(&policy.model, &ds, &mut cache, samples, &device)?;
+            let l1 = train::validate(&policy.model, &ds, &mut cache, samples, workers, &device)?;
             println!(
                 "{}: {} episodes, {} of {} samples, L1 (normalised, z = 0) {}",
                 model.display(),
@@ -542,12 +573,13 @@ fn serve(
     period_s: f64,
     encoder_dir: Option<PathBuf>,
     stats_every: f64,
+    workers: usize,
     net: &NetArgs,
 ) -> anyhow::Result<()> {
     use bilat_brain::serve::{Model, ServeOptions, Server, encoder_for};
     let policy = checkpoint::load(model, &candle_core::Device::Cpu)?;
     let cache = encoder_for(&policy.meta, encoder_dir)?;
-    let model = Model::new(policy, cache, period_s)?;
+    let model = Model::new(policy, cache, period_s)?.with_workers(workers);
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();

@@ -335,6 +335,7 @@ pub struct Model {
     period_s: f64,
     joint_names: Vec<String>,
     device: Device,
+    workers: usize,
 }
 
 /// The outcome of one forward pass.
@@ -373,7 +374,16 @@ impl Model {
             period_s,
             joint_names,
             device: Device::Cpu,
+            workers: 1,
         })
+    }
+
+    /// Splits each batched pass over up to `workers` threads (default 1; see
+    /// `act::parallel`).
+    #[must_use]
+    pub fn with_workers(mut self, workers: usize) -> Self {
+        self.workers = workers.max(1);
+        self
     }
 
     /// `<folder>@<sha8>`.
@@ -447,10 +457,10 @@ impl Model {
         } else {
             Some(Tensor::from_vec(language, (b, lang_dim), &self.device)?)
         };
-        let out = self
-            .policy
-            .model
-            .predict(&state, &images, language.as_ref())?;
+        let out =
+            self.policy
+                .model
+                .predict_parallel(&state, &images, language.as_ref(), self.workers)?;
         let (_, k, a) = out.dims3()?;
         let mut values: Vec<f32> = out.flatten_all()?.to_vec1()?;
         for (chunk, p) in values.chunks_exact_mut(k * a).zip(&used) {

@@ -58,6 +58,10 @@ pub struct TrainConfig {
     /// so the grip force drifts; with noise the force level has to come from the
     /// instruction and the phase of the task. 0 = none.
     pub torque_noise: f32,
+    /// Data-parallel workers: each batch is split into this many parts, each forward and
+    /// backward pass on its own thread, the gradients added (see `act::parallel`). Default
+    /// 1; the CLI's default is the core count.
+    pub workers: usize,
 }
 
 impl Default for TrainConfig {
@@ -73,6 +77,7 @@ impl Default for TrainConfig {
             transition_fraction: 0.5,
             velocity_noise: 0.0,
             torque_noise: 0.0,
+            workers: 1,
         }
     }
 }
@@ -259,6 +264,7 @@ pub fn validate(
     ds: &Dataset,
     cache: &mut EmbeddingCache,
     n: usize,
+    workers: usize,
     device: &Device,
 ) -> Result<Option<f32>, BrainError> {
     let total = ds.len(true);
@@ -271,7 +277,12 @@ pub fn validate(
     for chunk in indices.chunks(16) {
         let samples: Vec<Sample> = chunk.iter().map(|&i| ds.sample(true, i)).collect();
         let batch = make_batch(ds, &samples, cache, device)?;
-        let pred = model.predict(&batch.state, &batch.images, batch.language.as_ref())?;
+        let pred = model.predict_parallel(
+            &batch.state,
+            &batch.images,
+            batch.language.as_ref(),
+            workers,
+        )?;
         let keep = (1.0 - &batch.action_pad)?.unsqueeze(2)?;
         let err = (pred - &batch.actions)?.abs()?.broadcast_mul(&keep)?;
         sum += f64::from(err.sum_all()?.to_scalar::<f32>()?);
@@ -377,11 +388,12 @@ pub fn train(
         }
         (model, varmap, 0)
     };
+    let vars: Vec<candle_core::Var> = crate::act::trainable_vars(&varmap)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect();
     let mut opt = AdamW::new(
-        crate::act::trainable_vars(&varmap)
-            .into_iter()
-            .map(|(_, v)| v)
-            .collect(),
+        vars.clone(),
         ParamsAdamW {
             lr: act.lr,
             weight_decay: act.weight_decay,
@@ -389,7 +401,7 @@ pub fn train(
         },
     )?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ start);
-    let first_val_l1 = validate(&model, ds, cache, cfg.eval_samples, &device)?;
+    let first_val_l1 = validate(&model, ds, cache, cfg.eval_samples, cfg.workers, &device)?;
     let mut last_val_l1 = first_val_l1;
     let n_train = ds.len(false);
     let mut order: Vec<usize> = (0..n_train).collect();
@@ -438,8 +450,8 @@ pub fn train(
             perturb(&mut s.state[2 * dof..], cfg.torque_noise, &mut rng);
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
-        let loss = model.loss(&batch, true)?;
-        opt.backward_step(&loss.total)?;
+        let (loss, grads) = model.loss_and_grads(&batch, true, &vars, cfg.workers)?;
+        opt.step(&grads)?;
         step += 1;
         let done = (step - start) as f64 * act.batch as f64;
         on_event(Event::Step {
@@ -449,7 +461,7 @@ pub fn train(
             samples_per_s: done / t0.elapsed().as_secs_f64().max(1e-9),
         });
         if step % cfg.eval_every == 0 || step == cfg.steps {
-            last_val_l1 = validate(&model, ds, cache, cfg.eval_samples, &device)?;
+            last_val_l1 = validate(&model, ds, cache, cfg.eval_samples, cfg.workers, &device)?;
             if let Some(v) = last_val_l1 {
                 on_event(Event::Eval { step, val_l1: v });
             }

@@ -8,6 +8,7 @@ use candle_nn::VarBuilder;
 
 use super::config::Backbone;
 use super::layers::GroupNorm;
+use super::ops::im2col;
 
 /// Batch-norm epsilon (torchvision's default).
 const BN_EPS: f64 = 1e-5;
@@ -16,9 +17,9 @@ const BN_EPS: f64 = 1e-5;
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
-/// A 2-D convolution without bias, computed as im2col (strided slices of the padded input,
-/// stacked) times the `(C_out, C_in·k·k)` weight matrix: one GEMM forward, and a backward pass
-/// made only of GEMMs and slice copies. Measured faster than candle's `conv2d`, whose CPU
+/// A 2-D convolution without bias, computed as im2col ([`im2col`]: one pass over the input,
+/// padding included) times the `(C_out, C_in·k·k)` weight matrix: one GEMM forward, and a
+/// backward pass of GEMMs and one col2im. Measured faster than candle's `conv2d`, whose CPU
 /// backward runs a direct transposed convolution. The weight is `(C_out, C_in, k, k)` under
 /// `weight`, as torchvision stores it.
 #[derive(Debug, Clone)]
@@ -61,58 +62,9 @@ impl Conv {
                 "convolution takes {wcin} channels, got {cin}"
             )));
         }
-        let (s, p) = (self.stride, self.padding);
-        let ho = (h + 2 * p - k) / s + 1;
-        let wo = (w + 2 * p - k) / s + 1;
-        // Pad so that every window offset has `s·H_o` rows (and columns) to slice from,
-        // rounded up to a multiple of the stride so that the phases below are a reshape.
-        let hp = ((k - 1) + s * ho).max(h + 2 * p).next_multiple_of(s);
-        let wp = ((k - 1) + s * wo).max(w + 2 * p).next_multiple_of(s);
-        let mut xp = x.clone();
-        if hp > h {
-            xp = xp.pad_with_zeros(2, p, hp - h - p)?;
-        }
-        if wp > w {
-            xp = xp.pad_with_zeros(3, p, wp - w - p)?;
-        }
-        // Stride s: split the padded input once into its s×s phase planes (every s-th row
-        // and column from offset (a, b)); each window is then a plain slice of one plane.
-        let xp = xp.contiguous()?;
-        let mut phases: Vec<Option<Tensor>> = vec![None; s * s];
-        let mut phase = |a: usize, b: usize| -> candle_core::Result<Tensor> {
-            if s == 1 {
-                return Ok(xp.clone());
-            }
-            if let Some(t) = &phases[a * s + b] {
-                return Ok(t.clone());
-            }
-            let t = xp
-                .reshape((cin, n, hp / s, s, wp / s, s))?
-                .narrow(3, a, 1)?
-                .narrow(5, b, 1)?
-                .squeeze(5)?
-                .squeeze(3)?
-                .contiguous()?;
-            phases[a * s + b] = Some(t.clone());
-            Ok(t)
-        };
-        let mut windows = Vec::with_capacity(k * k);
-        for dy in 0..k {
-            for dx in 0..k {
-                windows.push(phase(dy % s, dx % s)?.narrow(2, dy / s, ho)?.narrow(
-                    3,
-                    dx / s,
-                    wo,
-                )?);
-            }
-        }
-        // (C_in, k·k, N, H_o, W_o): row index c·k·k + dy·k + dx, as the weight is laid out.
-        let cols = if windows.len() == 1 {
-            windows.remove(0).contiguous()?
-        } else {
-            Tensor::stack(&windows, 1)?
-        };
-        let cols = cols.reshape((cin * k * k, n * ho * wo))?;
+        let ho = (h + 2 * self.padding - k) / self.stride + 1;
+        let wo = (w + 2 * self.padding - k) / self.stride + 1;
+        let cols = im2col(x, k, self.stride, self.padding)?;
         let y = self.weight.reshape((cout, cin * k * k))?.matmul(&cols)?;
         y.reshape((cout, n, ho, wo))
     }

@@ -1,7 +1,8 @@
 //! Building blocks that backpropagate: layer norm, group norm, attention, feed-forward and the
 //! fixed sine position embeddings.
 //!
-//! Only differentiable primitives are used in anything trained: `candle_nn::ops::softmax` (not
+//! Only differentiable primitives (and the custom ops of `act::ops`, which have their own
+//! backward passes) are used in anything trained: `candle_nn::ops::softmax` (not
 //! `softmax_last_dim`) and `ops::layer_norm_slow` (not `LayerNorm::forward`), see
 //! `shared/NOTES.md`.
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
@@ -13,41 +14,7 @@ use candle_nn::{VarBuilder, ops};
 /// Layer-norm epsilon (PyTorch's default).
 const LN_EPS: f32 = 1e-5;
 
-/// `v` repeated as the `n` rows of an `(n, |v|)` matrix, computed as a column of ones times
-/// `v` as a row. Same values as `broadcast_as`, but the gradient of `v` is then a matrix
-/// product: candle's backward of a broadcast over *leading* dimensions takes its general
-/// strided-sum path (a division per element and dimension), measured as the largest cost of
-/// a CPU training step before this.
-pub fn repeat_rows(v: &Tensor, n: usize) -> candle_core::Result<Tensor> {
-    let ones = Tensor::ones((n, 1), v.dtype(), v.device())?;
-    ones.matmul(&v.reshape((1, v.elem_count()))?)
-}
-
-/// The shape of `v` without leading 1s, if it is a suffix of `x`'s shape: the number of
-/// times `v` repeats over `x`'s leading dimensions.
-fn leading_repeats(x: &Tensor, v: &Tensor) -> Option<usize> {
-    let vd: Vec<usize> = v.dims().iter().copied().skip_while(|&d| d == 1).collect();
-    let xd = x.dims();
-    (vd.len() <= xd.len() && xd[xd.len() - vd.len()..] == vd[..])
-        .then(|| xd[..xd.len() - vd.len()].iter().product())
-}
-
-/// `x + v` with `v` broadcast over `x`'s leading dimensions (see [`repeat_rows`]); any other
-/// broadcast falls back to `broadcast_add`.
-pub fn add_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
-    match leading_repeats(x, v) {
-        Some(n) if n > 1 => x + repeat_rows(v, n)?.reshape(x.shape())?,
-        _ => x.broadcast_add(v),
-    }
-}
-
-/// `x · v` with `v` broadcast over `x`'s leading dimensions (see [`repeat_rows`]).
-pub fn mul_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
-    match leading_repeats(x, v) {
-        Some(n) if n > 1 => x * repeat_rows(v, n)?.reshape(x.shape())?,
-        _ => x.broadcast_mul(v),
-    }
-}
+pub use super::ops::{add_rows, mul_rows};
 
 /// A fully connected layer `y = x Wᵀ + b` on `(.., in)` inputs, PyTorch names (`weight`
 /// `(out, in)`, `bias` `(out)`) and candle's/PyTorch's initialisation; the bias is added with
@@ -207,8 +174,9 @@ impl Attention {
         })
     }
 
-    /// q `(B, Sq, D)`, k and v `(B, Sk, D)`, optional additive key mask broadcastable to
-    /// `(B, heads, Sq, Sk)` (0 = attend, a large negative number = ignore) → `(B, Sq, D)`.
+    /// q `(B, Sq, D)`, k and v `(B, Sk, D)`, optional additive key mask `(B, 1, 1, Sk)` (as
+    /// [`key_padding_mask`] makes: 0 = attend, a large negative number = ignore) →
+    /// `(B, Sq, D)`.
     pub fn forward(
         &self,
         q: &Tensor,
@@ -217,27 +185,41 @@ impl Attention {
         mask: Option<&Tensor>,
         train: bool,
     ) -> candle_core::Result<Tensor> {
-        let (b, sq, d) = q.dims3()?;
+        let (b, _, d) = q.dims3()?;
         let sk = k.dim(1)?;
         let dh = d / self.heads;
-        let split = |x: Tensor, s: usize| {
-            x.reshape((b, s, self.heads, dh))?
-                .transpose(1, 2)?
-                .contiguous()
+        let scale = 1.0 / (dh as f64).sqrt();
+        // (B, S, D); head h is the column block h·Dh..(h+1)·Dh, used in place (a strided
+        // view that the matrix products read directly) instead of a (B, H, S, Dh) copy.
+        let q = self.q.forward(q)?;
+        let k = self.k.forward(k)?;
+        let v = self.v.forward(v)?;
+        // The mask as (B, 1, Sk), shared by the heads.
+        let mask = match mask {
+            Some(m) => Some(m.reshape((m.dim(0)?, 1, sk))?),
+            None => None,
         };
-        // (B, H, S, Dh)
-        let q = split(self.q.forward(q)?, sq)?;
-        let k = split(self.k.forward(k)?, sk)?;
-        let v = split(self.v.forward(v)?, sk)?;
-        // (B, H, Sq, Sk)
-        let mut scores = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?;
-        if let Some(m) = mask {
-            scores = scores.broadcast_add(m)?;
+        let mut heads = Vec::with_capacity(self.heads);
+        for h in 0..self.heads {
+            let qh = q.narrow(2, h * dh, dh)?;
+            let kh = k.narrow(2, h * dh, dh)?;
+            let vh = v.narrow(2, h * dh, dh)?;
+            // (B, Sq, Sk)
+            let mut scores = (qh.matmul(&kh.t()?)? * scale)?;
+            if let Some(m) = &mask {
+                scores = scores.broadcast_add(m)?;
+            }
+            let attn = ops::softmax(&scores, D::Minus1)?;
+            let attn = dropout(&attn, self.dropout, train)?;
+            heads.push(attn.matmul(&vh)?);
         }
-        let attn = ops::softmax(&scores, D::Minus1)?;
-        let attn = dropout(&attn, self.dropout, train)?;
-        // (B, H, Sq, Dh) -> (B, Sq, D)
-        let y = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, sq, d))?;
+        // (B, Sq, D)
+        let y = if heads.len() == 1 {
+            heads.remove(0)
+        } else {
+            Tensor::cat(&heads, 2)?
+        };
+        debug_assert_eq!(y.dim(0)?, b);
         self.out.forward(&y)
     }
 }

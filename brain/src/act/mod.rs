@@ -30,6 +30,8 @@ mod backbone;
 mod config;
 mod layers;
 mod model;
+mod ops;
+mod parallel;
 mod transformer;
 
 #[cfg(test)]
@@ -41,3 +43,4 @@ pub use model::{
     Act, ActLoss, Batch, kl_divergence, load_torchvision_resnet18, masked_l1, parameter_count,
     trainable_vars,
 };
+pub use parallel::{PartsLoss, default_workers, split};

@@ -43,9 +43,15 @@ pub struct ActLoss {
 /// latent dimension, averaged over the batch, as lerobot:
 /// `mean_b Σ_z −½ (1 + logvar − mu² − exp(logvar))`. Returns a scalar.
 pub fn kl_divergence(mu: &Tensor, logvar: &Tensor) -> candle_core::Result<Tensor> {
+    let b = mu.dim(0)?.max(1);
+    kl_sum(mu, logvar)? / b as f64
+}
+
+/// The KL term summed over the batch as well (see [`kl_divergence`]).
+fn kl_sum(mu: &Tensor, logvar: &Tensor) -> candle_core::Result<Tensor> {
     let one_plus = (logvar + 1.0)?;
     let inner = ((one_plus - mu.sqr()?)? - logvar.exp()?)?;
-    (inner * -0.5)?.sum(D::Minus1)?.mean_all()
+    (inner * -0.5)?.sum_all()
 }
 
 /// L1 between `pred` and `target` `(B, K, A)` over the positions where `pad` `(B, K)` is 0:
@@ -53,11 +59,32 @@ pub fn kl_divergence(mu: &Tensor, logvar: &Tensor) -> candle_core::Result<Tensor
 /// position changes nothing). lerobot divides by all elements instead, padded included; the
 /// two differ only by a constant factor per batch. Returns a scalar (0 when all are padded).
 pub fn masked_l1(pred: &Tensor, target: &Tensor, pad: &Tensor) -> candle_core::Result<Tensor> {
-    let (b, k, a) = pred.dims3()?;
+    let count = unpadded_elements(pad, pred.dim(D::Minus1)?)?;
+    masked_l1_sum(pred, target, pad)? / count.max(1.0)
+}
+
+/// The sum of `|pred − target|` over the unpadded elements (see [`masked_l1`]).
+fn masked_l1_sum(pred: &Tensor, target: &Tensor, pad: &Tensor) -> candle_core::Result<Tensor> {
+    let (b, k, _) = pred.dims3()?;
     let valid = (1.0 - pad.to_dtype(DType::F32)?)?.reshape((b, k, 1))?;
-    let abs = (pred - target)?.abs()?.broadcast_mul(&valid)?;
-    let count = (valid.sum_all()? * a as f64)?.maximum(1.0)?;
-    abs.sum_all()?.div(&count)
+    (pred - target)?.abs()?.broadcast_mul(&valid)?.sum_all()
+}
+
+/// Number of unpadded action elements of a batch: unpadded positions of `pad` `(B, K)` times
+/// the action width `a`.
+pub(super) fn unpadded_elements(pad: &Tensor, a: usize) -> candle_core::Result<f64> {
+    let valid = (1.0 - pad.to_dtype(DType::F32)?)?.sum_all()?;
+    Ok(f64::from(valid.to_scalar::<f32>()?) * a as f64)
+}
+
+/// What one part of a batch is divided by so that the losses of the parts add up to the loss
+/// of the whole batch: the whole batch's unpadded action elements (L1) and samples (KL).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct LossScale {
+    /// Unpadded action elements of the whole batch.
+    pub l1_elements: f64,
+    /// Samples in the whole batch.
+    pub samples: f64,
 }
 
 /// Scales each row of `(B, L)` to unit root-mean-square (`x · √L / ‖x‖`, all-zero rows stay
@@ -327,6 +354,19 @@ impl Act {
         train: bool,
         noise: Option<&Tensor>,
     ) -> Result<ActLoss, BrainError> {
+        self.loss_scaled(batch, train, noise, None)
+    }
+
+    /// The loss of `batch` as a part of a larger batch whose normalisers are `scale`
+    /// (`None`: `batch` is the whole): the parts' losses (and gradients) add up to those of
+    /// the whole batch.
+    pub(super) fn loss_scaled(
+        &self,
+        batch: &Batch,
+        train: bool,
+        noise: Option<&Tensor>,
+        scale: Option<LossScale>,
+    ) -> Result<ActLoss, BrainError> {
         let c = &self.cfg;
         let b = self.check_obs(&batch.state, &batch.images, batch.language.as_ref())?;
         if batch.actions.dims() != [b, c.chunk, c.action_dim] {
@@ -361,8 +401,16 @@ impl Act {
             batch.language.as_ref(),
             train,
         )?;
-        let l1 = masked_l1(&pred, &batch.actions, &batch.action_pad)?;
-        let kl = kl_divergence(&mu, &logvar)?;
+        let scale = match scale {
+            Some(s) => s,
+            None => LossScale {
+                l1_elements: unpadded_elements(&batch.action_pad, c.action_dim)?,
+                samples: b as f64,
+            },
+        };
+        let l1 = (masked_l1_sum(&pred, &batch.actions, &batch.action_pad)?
+            / scale.l1_elements.max(1.0))?;
+        let kl = (kl_sum(&mu, &logvar)? / scale.samples.max(1.0))?;
         let total = (&l1 + (&kl * c.beta)?)?;
         Ok(ActLoss {
             total,

@@ -52,15 +52,19 @@ fn det(shape: &[usize], phase: f32) -> Tensor {
 }
 
 fn batch(cfg: &ActConfig) -> Batch {
+    batch_of(cfg, B)
+}
+
+fn batch_of(cfg: &ActConfig, b: usize) -> Batch {
     let images =
-        ((det(&[B, cfg.cameras, 3, cfg.image_height, cfg.image_width], 0.3) + 1.0).unwrap() * 0.5)
+        ((det(&[b, cfg.cameras, 3, cfg.image_height, cfg.image_width], 0.3) + 1.0).unwrap() * 0.5)
             .unwrap();
     Batch {
-        state: det(&[B, cfg.state_dim], 0.1),
+        state: det(&[b, cfg.state_dim], 0.1),
         images,
-        language: (cfg.language_dim > 0).then(|| det(&[B, cfg.language_dim], 0.7)),
-        actions: det(&[B, cfg.chunk, cfg.action_dim], 1.1),
-        action_pad: Tensor::zeros((B, cfg.chunk), DType::U8, &Device::Cpu).unwrap(),
+        language: (cfg.language_dim > 0).then(|| det(&[b, cfg.language_dim], 0.7)),
+        actions: det(&[b, cfg.chunk, cfg.action_dim], 1.1),
+        action_pad: Tensor::zeros((b, cfg.chunk), DType::U8, &Device::Cpu).unwrap(),
     }
 }
 
@@ -662,6 +666,86 @@ fn timing_cpu_config() {
             "cpu config, batch {bsz}: predict {pred_ms:.1} ms/chunk, train step {:.1} ms ({:.1} samples/s)",
             step * 1000.0,
             bsz as f64 / step
+        );
+    }
+}
+
+#[test]
+fn split_is_even_and_covers_the_batch() {
+    assert_eq!(split(8, 2), vec![(0, 4), (4, 4)]);
+    assert_eq!(split(7, 3), vec![(0, 3), (3, 2), (5, 2)]);
+    assert_eq!(split(2, 8), vec![(0, 1), (1, 1)]);
+    assert_eq!(split(5, 0), vec![(0, 5)]);
+    assert_eq!(split(0, 2), Vec::<(usize, usize)>::new());
+}
+
+/// Inference split over workers is the single pass, value for value.
+#[test]
+fn parallel_predict_equals_one_pass() {
+    let cfg = tiny(8);
+    let (_, act) = build(&cfg);
+    let x = batch_of(&cfg, 5);
+    let one = act
+        .predict(&x.state, &x.images, x.language.as_ref())
+        .unwrap();
+    let three = act
+        .predict_parallel(&x.state, &x.images, x.language.as_ref(), 3)
+        .unwrap();
+    assert_eq!(one.dims(), three.dims());
+    let diff = max_abs_diff(&one, &three);
+    assert!(diff < 1e-5, "max difference {diff}");
+}
+
+/// The validation loss (no randomness) and every gradient computed in parts equal those of
+/// one pass over the whole batch, with uneven padding between the parts (so a part scaled by
+/// its own count instead of the batch's would differ).
+#[test]
+fn parts_loss_and_gradients_equal_one_pass() {
+    let cfg = tiny(8);
+    let (varmap, act) = build(&cfg);
+    let vars: Vec<candle_core::Var> = trainable_vars(&varmap)
+        .into_iter()
+        .map(|(_, v)| v)
+        .collect();
+    let mut x = batch_of(&cfg, 5);
+    let mut pad = vec![0u8; 5 * cfg.chunk];
+    pad[cfg.chunk - 1] = 1;
+    pad[cfg.chunk - 2] = 1;
+    x.action_pad = Tensor::from_vec(pad, (5, cfg.chunk), &Device::Cpu).unwrap();
+    let whole = act.loss(&x, false).unwrap();
+    let g_whole = whole.total.backward().unwrap();
+    let (parts, g_parts) = act.loss_and_grads(&x, false, &vars, 2).unwrap();
+    assert!(
+        (whole.l1 - parts.l1).abs() < 1e-5,
+        "{} vs {}",
+        whole.l1,
+        parts.l1
+    );
+    assert!(
+        (whole.kl - parts.kl).abs() < 1e-5,
+        "{} vs {}",
+        whole.kl,
+        parts.kl
+    );
+    for v in &vars {
+        let a = g_whole
+            .get(v.as_tensor())
+            .expect("a gradient of the whole batch");
+        let b = g_parts
+            .get(v.as_tensor())
+            .expect("a gradient from the parts");
+        // f32 sums in another order: 1e-4 absolute plus 1e-3 of the gradient's size.
+        let scale = a
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let diff = max_abs_diff(a, b);
+        assert!(
+            diff < 1e-4 + 1e-3 * scale,
+            "gradient differs by {diff} (largest element {scale})"
         );
     }
 }

@@ -1,0 +1,169 @@
+//! Data parallelism over the batch: a batch is split into up to `workers` parts of nearly
+//! equal size, each part runs its forward (and backward) pass on its own thread, and the
+//! results are joined — the chunks concatenated, the gradients added.
+//!
+//! Why not candle's own threads: at this model's sizes most operations are small (a few
+//! thousand to a few hundred thousand elements), and splitting each of them over threads costs
+//! more than it gains (measured, `cpu` config, 2 cores: inference at batch 1 6.0 ms with one
+//! thread, 8.5 ms with two). Whole samples are independent, so splitting the batch keeps
+//! every thread busy with work of its own for the whole pass. Run with candle at one thread
+//! (`RAYON_NUM_THREADS=1`), or the two kinds of parallelism compete for the same cores.
+//!
+//! The losses of the parts are scaled by the whole batch's normalisers (see
+//! [`LossScale`](super::model::LossScale)), so their sum, and the sum of their gradients, is
+//! exactly the loss and gradient of the whole batch: only the random draws (dropout, the
+//! latent's noise) differ from a single pass, as they do between any two passes.
+
+use candle_core::Tensor;
+use candle_core::Var;
+use candle_core::backprop::GradStore;
+
+use super::model::{Act, Batch, LossScale, unpadded_elements};
+use crate::BrainError;
+
+/// The batch ranges `(start, len)` of `b` samples split into at most `workers` parts, the
+/// first `b % parts` one sample larger. No part is empty.
+pub fn split(b: usize, workers: usize) -> Vec<(usize, usize)> {
+    let parts = workers.clamp(1, b.max(1));
+    let (base, extra) = (b / parts, b % parts);
+    let mut start = 0;
+    (0..parts)
+        .map(|i| {
+            let len = base + usize::from(i < extra);
+            let r = (start, len);
+            start += len;
+            r
+        })
+        .filter(|&(_, len)| len > 0)
+        .collect()
+}
+
+/// Samples `start..start + len` of a batch.
+fn part(batch: &Batch, start: usize, len: usize) -> candle_core::Result<Batch> {
+    Ok(Batch {
+        state: batch.state.narrow(0, start, len)?,
+        images: batch.images.narrow(0, start, len)?,
+        language: match &batch.language {
+            Some(l) => Some(l.narrow(0, start, len)?),
+            None => None,
+        },
+        actions: batch.actions.narrow(0, start, len)?,
+        action_pad: batch.action_pad.narrow(0, start, len)?,
+    })
+}
+
+/// Runs `f` on every range concurrently (the first on the calling thread) and returns the
+/// results in range order; the first error wins.
+fn run_parts<T: Send>(
+    ranges: &[(usize, usize)],
+    f: impl Fn(usize, usize) -> Result<T, BrainError> + Sync,
+) -> Result<Vec<T>, BrainError> {
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = ranges[1..]
+            .iter()
+            .map(|&(start, len)| scope.spawn(move || f(start, len)))
+            .collect();
+        let (s0, l0) = ranges[0];
+        let mut out = vec![f(s0, l0)];
+        for h in handles {
+            out.push(h.join().unwrap_or_else(|_| {
+                Err(BrainError::Config(
+                    "a data-parallel worker thread panicked".into(),
+                ))
+            }));
+        }
+        out.into_iter().collect()
+    })
+}
+
+/// Training loss figures of a whole batch computed in parts.
+#[derive(Debug, Clone, Copy)]
+pub struct PartsLoss {
+    /// Masked L1 of the whole batch.
+    pub l1: f32,
+    /// KL term of the whole batch.
+    pub kl: f32,
+}
+
+impl Act {
+    /// [`Act::predict`] with the batch split over up to `workers` threads; the same result
+    /// (inference has no randomness).
+    pub fn predict_parallel(
+        &self,
+        state: &Tensor,
+        images: &Tensor,
+        language: Option<&Tensor>,
+        workers: usize,
+    ) -> Result<Tensor, BrainError> {
+        let ranges = split(state.dim(0)?, workers);
+        if ranges.len() <= 1 {
+            return self.predict(state, images, language);
+        }
+        let chunks = run_parts(&ranges, |start, len| {
+            let lang = match language {
+                Some(l) => Some(l.narrow(0, start, len)?),
+                None => None,
+            };
+            self.predict(
+                &state.narrow(0, start, len)?,
+                &images.narrow(0, start, len)?,
+                lang.as_ref(),
+            )
+        })?;
+        Ok(Tensor::cat(&chunks, 0)?)
+    }
+
+    /// The training (`train`) or validation loss of `batch` and the gradients of `vars`,
+    /// with the batch split over up to `workers` threads (each part's forward and backward
+    /// pass on its own thread). The gradients are those of the whole batch's loss.
+    pub fn loss_and_grads(
+        &self,
+        batch: &Batch,
+        train: bool,
+        vars: &[Var],
+        workers: usize,
+    ) -> Result<(PartsLoss, GradStore), BrainError> {
+        let b = batch.state.dim(0)?;
+        let scale = LossScale {
+            l1_elements: unpadded_elements(&batch.action_pad, batch.actions.dim(2)?)?,
+            samples: b as f64,
+        };
+        let ranges = split(b, workers);
+        let parts = run_parts(&ranges, |start, len| {
+            let p = part(batch, start, len)?;
+            let loss = self.loss_scaled(&p, train, None, Some(scale))?;
+            let grads = loss.total.backward()?;
+            Ok((loss.l1, loss.kl, grads))
+        })?;
+        let mut figures = PartsLoss { l1: 0.0, kl: 0.0 };
+        let mut total: Option<GradStore> = None;
+        for (l1, kl, grads) in parts {
+            figures.l1 += l1;
+            figures.kl += kl;
+            match &mut total {
+                None => total = Some(grads),
+                Some(t) => {
+                    for v in vars {
+                        let Some(g) = grads.get(v.as_tensor()) else {
+                            continue;
+                        };
+                        let sum = match t.get(v.as_tensor()) {
+                            Some(prev) => (prev + g)?,
+                            None => g.clone(),
+                        };
+                        t.insert(v.as_tensor(), sum);
+                    }
+                }
+            }
+        }
+        let grads = total.ok_or_else(|| BrainError::Config("an empty batch".into()))?;
+        Ok((figures, grads))
+    }
+}
+
+/// The number of data-parallel workers to use when the user gave none: the cores this
+/// process may run on.
+pub fn default_workers() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}
