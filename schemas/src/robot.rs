@@ -90,6 +90,62 @@ impl RobotSpec {
         }
     }
 
+    /// ALPHA-α, the bimanual platform of Bi-ACT (arXiv 2411.09942): two arms, `left` and
+    /// `right`, each with 6 revolute joints and a gripper motor, and four cameras (`overhead`,
+    /// `side`, `left_gripper`, `right_gripper`). Joint names are `<arm>_joint1..7`.
+    ///
+    /// What is published is the structure (6 DOF + gripper per arm, motors usable in torque
+    /// mode, 1000 Hz joints); **the limits and actuators here are guessed** and documented as
+    /// such: joints 1–3 (yaw, shoulder pitch, elbow pitch) are taken as DYNAMIXEL XM540-class
+    /// motors (10 N·m, 3.0 rad/s), joints 4–6 (forearm roll, wrist pitch, wrist roll) and the
+    /// gripper motor (joint7) as XM430-class (4.1 N·m, 4.8 rad/s). Joint7 is the gripper
+    /// motor's shaft angle: 1.0 rad fully open (100 mm between the fingers), larger = more
+    /// closed (the simulation's transmission is 20 mm of gap per rad), 4.5 rad the closed stop.
+    pub fn alpha_alpha() -> Self {
+        use std::f64::consts::PI;
+        let arm = |side: &str| {
+            let j = |k: usize, kind, lower_rad, upper_rad, v: f64, t: f64| JointSpec {
+                name: format!("{side}_joint{k}"),
+                kind,
+                lower_rad,
+                upper_rad,
+                max_velocity_rad_s: v,
+                max_torque_nm: t,
+            };
+            ArmSpec {
+                name: side.to_owned(),
+                joints: vec![
+                    j(1, JointKind::Revolute, -0.9 * PI, 0.9 * PI, 3.0, 10.0),
+                    j(2, JointKind::Revolute, -0.6 * PI, 0.6 * PI, 3.0, 10.0),
+                    j(3, JointKind::Revolute, -0.75 * PI, 0.75 * PI, 3.0, 10.0),
+                    j(4, JointKind::Revolute, -PI, PI, 4.8, 4.1),
+                    j(5, JointKind::Revolute, -0.6 * PI, 0.6 * PI, 4.8, 4.1),
+                    j(6, JointKind::Revolute, -PI, PI, 4.8, 4.1),
+                    j(7, JointKind::Gripper, 1.0, 4.5, 4.8, 4.1),
+                ],
+            }
+        };
+        Self {
+            model: "alpha-alpha".to_owned(),
+            arms: vec![arm("left"), arm("right")],
+            cameras: ["overhead", "side", "left_gripper", "right_gripper"]
+                .map(str::to_owned)
+                .to_vec(),
+        }
+    }
+
+    /// Index of the first joint of each arm in stream order.
+    pub fn arm_offsets(&self) -> Vec<usize> {
+        self.arms
+            .iter()
+            .scan(0, |acc, a| {
+                let start = *acc;
+                *acc += a.joints.len();
+                Some(start)
+            })
+            .collect()
+    }
+
     /// All joints of all arms, in stream order.
     pub fn joints(&self) -> impl Iterator<Item = &JointSpec> {
         self.arms.iter().flat_map(|a| a.joints.iter())
@@ -134,6 +190,38 @@ mod tests {
         for j in s.joints() {
             assert!(j.lower_rad < j.upper_rad, "{}", j.name);
         }
+    }
+
+    #[test]
+    fn alpha_alpha_has_two_seven_joint_arms_and_four_cameras() {
+        let s = RobotSpec::alpha_alpha();
+        assert_eq!(s.model, "alpha-alpha");
+        assert_eq!(s.arms.len(), 2);
+        assert_eq!(s.arms[0].name, "left");
+        assert_eq!(s.arms[1].name, "right");
+        assert!(s.arms.iter().all(|a| a.joints.len() == 7));
+        assert_eq!(s.dof(), 14);
+        assert_eq!(s.state_dim(), 42);
+        // 84 values per tick over leader + follower.
+        assert_eq!(2 * s.state_dim(), 84);
+        assert_eq!(s.gripper_indices(), vec![6, 13]);
+        assert_eq!(s.arm_offsets(), vec![0, 7]);
+        let names = s.joint_names();
+        assert_eq!(names[0], "left_joint1");
+        assert_eq!(names[13], "right_joint7");
+        let unique: std::collections::BTreeSet<_> = names.iter().collect();
+        assert_eq!(unique.len(), 14, "joint names must be unique: {names:?}");
+        assert_eq!(
+            s.cameras,
+            ["overhead", "side", "left_gripper", "right_gripper"]
+        );
+        for j in s.joints() {
+            assert!(j.lower_rad < j.upper_rad, "{}", j.name);
+            assert!(j.max_torque_nm > 0.0 && j.max_velocity_rad_s > 0.0);
+        }
+        let back: RobotSpec =
+            serde_json::from_str(&serde_json::to_string(&s).expect("serialise")).expect("parse");
+        assert_eq!(back, s);
     }
 
     #[test]

@@ -7,7 +7,29 @@
 
 use rapier3d::prelude::*;
 
-use crate::world::{CupStackingCell, Rgb};
+use crate::world::{CupStackingCell, Drawable, Rgb};
+
+/// What a camera can see: the colliders to draw and where the follower wrists are.
+pub trait Scene {
+    /// Colliders the cameras draw, with their colours.
+    fn drawables(&self) -> &[Drawable];
+    /// The collider set (current poses).
+    fn colliders(&self) -> &ColliderSet;
+    /// World pose of follower arm `arm`'s wrist (gripper body), for gripper cameras.
+    fn wrist_pose(&self, arm: usize) -> Pose;
+}
+
+impl Scene for CupStackingCell {
+    fn drawables(&self) -> &[Drawable] {
+        CupStackingCell::drawables(self)
+    }
+    fn colliders(&self) -> &ColliderSet {
+        CupStackingCell::colliders(self)
+    }
+    fn wrist_pose(&self, _arm: usize) -> Pose {
+        self.follower_wrist_pose()
+    }
+}
 
 /// Where a camera is.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -19,8 +41,10 @@ pub enum Mount {
         /// Point it looks at.
         target: [f32; 3],
     },
-    /// On the follower's wrist: eye and look-at point in the wrist frame [m].
+    /// On a follower wrist: eye and look-at point in the wrist frame [m].
     Wrist {
+        /// Which follower arm (spec order).
+        arm: usize,
         /// Camera position in the wrist frame.
         eye: [f32; 3],
         /// Point it looks at, in the wrist frame.
@@ -61,6 +85,7 @@ pub fn cup_cell_cameras() -> Vec<Camera> {
         Camera {
             name: "gripper".into(),
             mount: Mount::Wrist {
+                arm: 0,
                 // In front of the palm, above the fingers, looking at the grip.
                 eye: [0.09, 0.0, 0.03],
                 target: [0.17, 0.0, -0.01],
@@ -92,7 +117,7 @@ pub struct Renderer {
 
 impl Renderer {
     /// A renderer for frames of `width × height` pixels.
-    pub fn new(cell: &CupStackingCell, width: usize, height: usize) -> Self {
+    pub fn new<S: Scene + ?Sized>(cell: &S, width: usize, height: usize) -> Self {
         let mut meshes = Vec::new();
         for d in cell.drawables() {
             let Some(c) = cell.colliders().get(d.collider) else {
@@ -101,6 +126,8 @@ impl Renderer {
             let shape = c.shape();
             let mesh = if let Some(b) = shape.as_cuboid() {
                 Some(b.to_trimesh())
+            } else if let Some(c) = shape.as_cylinder() {
+                Some(c.to_trimesh(12))
             } else {
                 shape
                     .as_convex_polyhedron()
@@ -132,15 +159,15 @@ impl Renderer {
     }
 
     /// Renders one frame into `rgb` (`3·width·height` bytes, row-major rgb8).
-    pub fn render(&mut self, cell: &CupStackingCell, camera: &Camera, rgb: &mut [u8]) {
+    pub fn render<S: Scene + ?Sized>(&mut self, cell: &S, camera: &Camera, rgb: &mut [u8]) {
         let (w, h) = (self.width, self.height);
         // Background: a dim wall gradient, computed once.
         rgb.copy_from_slice(&self.background);
         self.depth.fill(0.0);
         let (eye, target) = match camera.mount {
             Mount::World { eye, target } => (Vector::from(eye), Vector::from(target)),
-            Mount::Wrist { eye, target } => {
-                let p = cell.follower_wrist_pose();
+            Mount::Wrist { arm, eye, target } => {
+                let p = cell.wrist_pose(arm);
                 (
                     p.transform_point(Vector::from(eye)),
                     p.transform_point(Vector::from(target)),

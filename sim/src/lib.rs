@@ -11,8 +11,14 @@
 //! ```
 #![warn(missing_docs)]
 
+pub mod alpha;
+pub mod bimanual;
 pub mod camera;
+pub mod cell;
+pub mod kinematics;
 pub mod omx;
 pub mod operator;
+pub mod physics;
+pub mod sponge;
 pub mod stages;
 pub mod world;

@@ -13,6 +13,8 @@
 
 use nalgebra::{Rotation3, Vector3};
 
+use crate::kinematics::PlanarArm;
+
 /// Joint1 origin in the robot base frame [m] (base on the table top).
 pub const J1_M: [f64; 3] = [0.0, 0.0, 0.017];
 /// Joint2 origin at zero angles [m].
@@ -114,28 +116,18 @@ pub fn gravity_torque_nm(q: &[f64; 4], gravity_m_s2: f64) -> [f64; 4] {
     tau
 }
 
+/// The arm as a planar chain (joint origins of the ROBOTIS URDF).
+pub const PLANAR: PlanarArm = PlanarArm {
+    shoulder_m: J2_M,
+    upper_arm_m: UPPER_ARM_M,
+    forearm_m: FOREARM_M,
+    hand_m: HAND_M,
+};
+
 /// Inverse kinematics for a grip centre position [m] (base frame) with the gripper pitched down
 /// by `pitch_down_rad` (0 = horizontal). Elbow-up solution; `None` when out of reach.
 pub fn inverse_kinematics(target_m: &Vector3<f64>, pitch_down_rad: f64) -> Option<[f64; 4]> {
-    let yaw = target_m.y.atan2(target_m.x);
-    let r = target_m.x.hypot(target_m.y);
-    // Wrist (joint4) position in the arm plane, relative to joint2.
-    let r4 = r - HAND_M * pitch_down_rad.cos() - J2_M[0];
-    let z4 = target_m.z + HAND_M * pitch_down_rad.sin() - J2_M[2];
-    let l1 = UPPER_ARM_M[0].hypot(UPPER_ARM_M[1]);
-    let l2 = FOREARM_M;
-    let d2 = r4 * r4 + z4 * z4;
-    let c = (d2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2);
-    if !(-1.0..=1.0).contains(&c) {
-        return None;
-    }
-    let delta = -c.acos();
-    let elev2 = z4.atan2(r4) - (l2 * delta.sin()).atan2(l1 + l2 * delta.cos());
-    let elev2_zero = UPPER_ARM_M[1].atan2(UPPER_ARM_M[0]);
-    let q2 = elev2_zero - elev2;
-    let q3 = -(elev2 + delta) - q2;
-    let q4 = pitch_down_rad - q2 - q3;
-    Some([yaw, q2, q3, q4])
+    PLANAR.inverse(target_m, pitch_down_rad)
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::omx;
+use crate::physics::min_jerk;
 use crate::world::{ARM_DOF, CupLayout};
 
 /// The grip an instruction asks for.
@@ -39,6 +40,14 @@ impl GripIntent {
     /// Reads the intended grip from an instruction, e.g. "softly grasp the cup". Unknown or
     /// contradictory wording is an error that lists what is understood.
     pub fn from_instruction(text: &str) -> Result<Self, String> {
+        Self::from_instruction_with_examples(
+            text,
+            ["softly grasp the cup", "strongly grasp the cup"],
+        )
+    }
+
+    /// As [`GripIntent::from_instruction`], naming `examples` (soft, strong) in the error.
+    pub fn from_instruction_with_examples(text: &str, examples: [&str; 2]) -> Result<Self, String> {
         let lower = text.to_lowercase();
         let words: Vec<&str> = lower
             .split(|c: char| !c.is_alphanumeric())
@@ -50,9 +59,11 @@ impl GripIntent {
             (true, false) => Ok(Self::Soft),
             (false, true) => Ok(Self::Strong),
             _ => Err(format!(
-                "{text:?}: the simulated operator needs exactly one grip word; soft: {}; strong: {} (e.g. \"softly grasp the cup\", \"strongly grasp the cup\")",
+                "{text:?}: the simulated operator needs exactly one grip word; soft: {}; strong: {} (e.g. {:?}, {:?})",
                 SOFT_WORDS.join(", "),
-                STRONG_WORDS.join(", ")
+                STRONG_WORDS.join(", "),
+                examples[0],
+                examples[1]
             )),
         }
     }
@@ -122,6 +133,26 @@ pub enum Phase {
     Done,
 }
 
+impl Phase {
+    /// Name for progress displays.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Settle => "settle",
+            Phase::Reach => "reach",
+            Phase::PreGrasp => "pre-grasp",
+            Phase::Approach => "approach",
+            Phase::Close => "close",
+            Phase::Lift => "lift",
+            Phase::Carry => "carry",
+            Phase::Lower => "lower",
+            Phase::Release => "release",
+            Phase::Retreat => "retreat",
+            Phase::Home => "home",
+            Phase::Done => "done",
+        }
+    }
+}
+
 /// The simulated operator.
 #[derive(Debug, Clone)]
 pub struct Operator {
@@ -141,11 +172,6 @@ pub struct Operator {
     stall_s: f64,
     /// The fingers have been felt to meet the cup: squeeze with the intended grip from now on.
     contact_felt: bool,
-}
-
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
 impl Operator {
@@ -340,6 +366,28 @@ impl Operator {
 
     fn gripper_open(&self, angle: f64, velocity: f64) -> f64 {
         (self.gripper_k * (1.3 - angle) - self.gripper_d * velocity).clamp(-0.15, 0.15)
+    }
+}
+
+impl crate::cell::TeleopOperator for Operator {
+    fn hand_torques(
+        &mut self,
+        t_s: f64,
+        angle: &[f64],
+        velocity: &[f64],
+        dt_s: f64,
+        out: &mut [f64],
+    ) {
+        let q: [f64; ARM_DOF] = std::array::from_fn(|j| angle[j]);
+        let v: [f64; ARM_DOF] = std::array::from_fn(|j| velocity[j]);
+        let tau = self.hand_torque(t_s, &q, &v, dt_s);
+        out[..ARM_DOF].copy_from_slice(&tau);
+    }
+    fn phase_name(&self) -> &'static str {
+        self.phase().name()
+    }
+    fn finished(&self) -> bool {
+        self.phase() == Phase::Done
     }
 }
 

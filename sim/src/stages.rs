@@ -1,7 +1,9 @@
-//! Task stages of cup stacking, detected from the physics state: pick (cup lifted in the
-//! grip), move (cup held above the two base cups), place (cup released, resting on both base
-//! cups, still), and the grasp window used for force statistics.
+//! Task stages, detected from the physics state, and the grasp window used for force
+//! statistics. Cup stacking: pick (cup lifted in the grip), move (cup held above the two base
+//! cups), place (cup released, resting on both base cups, still). Sponge twisting
+//! ([`SpongeStages`]): grab, lift, twist.
 
+use crate::sponge::{SPONGE_REST_Z_M, SpongeTwistingCell};
 use crate::world::{BASE_CUP_HEIGHT_M, CUP_HEIGHT_M, CupStackingCell};
 
 /// Stage names in order.
@@ -91,5 +93,106 @@ impl CupStages {
     /// Whether the cup currently rests on both base cups (the place condition holds now).
     pub fn resting(&self) -> bool {
         self.resting_since_s.is_some()
+    }
+}
+
+impl crate::cell::StageTracker<CupStackingCell> for CupStages {
+    fn update(&mut self, cell: &CupStackingCell) {
+        CupStages::update(self, cell);
+    }
+    fn names(&self) -> &'static [&'static str] {
+        &STAGE_NAMES
+    }
+    fn reached_s(&self) -> Vec<Option<f64>> {
+        self.reached_s.to_vec()
+    }
+    fn grasp_window_s(&self) -> (Option<f64>, Option<f64>) {
+        (self.grasp_start_s, self.grasp_end_s)
+    }
+}
+
+/// Stage names of sponge twisting, in order.
+pub const SPONGE_STAGE_NAMES: [&str; 3] = ["grab", "lift", "twist"];
+/// Relative twist of the sponge's halves that counts as twisted [rad].
+pub const TWIST_ANGLE_RAD: f64 = 0.6;
+/// How long the twist must be held to count [s].
+pub const TWIST_HOLD_S: f64 = 0.3;
+/// Height of the sponge's axis above its resting height that counts as lifted [m].
+pub const LIFT_HEIGHT_M: f64 = 0.03;
+
+/// Stage tracker of sponge twisting, updated every step: grab (both grippers holding), lift
+/// (sponge off the table while held), twist (relative rotation of its halves ≥
+/// [`TWIST_ANGLE_RAD`] while held and lifted, for [`TWIST_HOLD_S`]); the grasp window runs from
+/// [`GRASP_SETTLE_S`] after both grips close to the first loss of either.
+#[derive(Debug, Clone, Default)]
+pub struct SpongeStages {
+    /// Sim time each stage was reached [s].
+    pub reached_s: [Option<f64>; 3],
+    /// Start of the grasp window [s].
+    pub grasp_start_s: Option<f64>,
+    /// End of the grasp window [s].
+    pub grasp_end_s: Option<f64>,
+    /// Largest relative twist seen while held [rad].
+    pub max_twist_rad: f64,
+    grip_since_s: Option<f64>,
+    twist_since_s: Option<f64>,
+}
+
+impl SpongeStages {
+    /// Whether each follower arm grips the sponge now (both fingers pressing).
+    pub fn grips(cell: &SpongeTwistingCell) -> [bool; 2] {
+        let on = cell.fingers_on_sponge();
+        let f = cell.finger_forces_n();
+        std::array::from_fn(|a| {
+            on[a][0] && on[a][1] && f[a][0] > GRIP_FORCE_N && f[a][1] > GRIP_FORCE_N
+        })
+    }
+}
+
+impl crate::cell::StageTracker<SpongeTwistingCell> for SpongeStages {
+    fn update(&mut self, cell: &SpongeTwistingCell) {
+        let t = cell.time_s();
+        let grips = Self::grips(cell);
+        let held = grips[0] && grips[1];
+        if held {
+            let since = *self.grip_since_s.get_or_insert(t);
+            if self.grasp_start_s.is_none() && t - since >= GRASP_SETTLE_S {
+                self.grasp_start_s = Some(t);
+            }
+        } else {
+            self.grip_since_s = None;
+            if self.grasp_start_s.is_some() && self.grasp_end_s.is_none() {
+                self.grasp_end_s = Some(t);
+            }
+        }
+        if self.reached_s[0].is_none() && held {
+            self.reached_s[0] = Some(t);
+        }
+        let lifted =
+            !cell.sponge_on_table() && cell.sponge_centre_m().z > SPONGE_REST_Z_M + LIFT_HEIGHT_M;
+        if self.reached_s[0].is_some() && self.reached_s[1].is_none() && held && lifted {
+            self.reached_s[1] = Some(t);
+        }
+        let twist = cell.sponge_twist_rad().abs();
+        if held {
+            self.max_twist_rad = self.max_twist_rad.max(twist);
+        }
+        if self.reached_s[1].is_some() && held && lifted && twist >= TWIST_ANGLE_RAD {
+            let since = *self.twist_since_s.get_or_insert(t);
+            if self.reached_s[2].is_none() && t - since >= TWIST_HOLD_S {
+                self.reached_s[2] = Some(t);
+            }
+        } else {
+            self.twist_since_s = None;
+        }
+    }
+    fn names(&self) -> &'static [&'static str] {
+        &SPONGE_STAGE_NAMES
+    }
+    fn reached_s(&self) -> Vec<Option<f64>> {
+        self.reached_s.to_vec()
+    }
+    fn grasp_window_s(&self) -> (Option<f64>, Option<f64>) {
+        (self.grasp_start_s, self.grasp_end_s)
     }
 }

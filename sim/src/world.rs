@@ -18,9 +18,8 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
 use crate::omx;
-
-/// Physics step [s].
-pub const STEP_S: f64 = 0.001;
+pub use crate::physics::STEP_S;
+use crate::physics::{self, new_world, rod_inertia, to_na, v3};
 /// Number of joints per arm (4 revolute + gripper motor).
 pub const ARM_DOF: usize = 5;
 /// Cup height [m].
@@ -119,14 +118,6 @@ pub struct CupStackingCell {
     steps: u64,
 }
 
-fn v3(x: f64, y: f64, z: f64) -> Vector {
-    Vector::new(x as f32, y as f32, z as f32)
-}
-
-fn to_na(v: Vector) -> Vector3<f64> {
-    Vector3::new(f64::from(v.x), f64::from(v.y), f64::from(v.z))
-}
-
 /// Points of a vertical prism over a regular polygon (`half = true`: the half with y ≥ 0).
 /// Vertices sit half a step off the axes, so the prism shows a flat face towards +y at
 /// distance `apothem_m`.
@@ -151,26 +142,11 @@ fn prism_points(apothem_m: f64, height: f64, segments: usize, half: bool) -> Vec
     pts
 }
 
-fn rod_inertia(mass: f64, length: f64, axis: usize) -> Vector {
-    let i = mass * length * length / 12.0;
-    let small = mass * 0.02 * 0.02 / 6.0;
-    let mut v = [i + small, i + small, i + small];
-    v[axis] = small;
-    v3(v[0], v[1], v[2])
-}
-
 impl CupStackingCell {
     /// Builds the cell for a seed: cup positions vary by a few centimetres.
     pub fn new(seed: u64) -> Self {
         let layout = CupLayout::from_seed(seed);
-        let mut world = PhysicsWorld::new();
-        world.gravity = v3(0.0, 0.0, -9.81);
-        let ip = &mut world.integration_parameters;
-        ip.dt = STEP_S as f32;
-        ip.contact_softness = SpringCoefficients::new(1000.0, 1.0);
-        ip.static_contact_softness = SpringCoefficients::new(1000.0, 1.0);
-        ip.contact_recycling = false;
-        ip.num_solver_iterations = 2;
+        let mut world = new_world();
 
         let mut drawables = Vec::new();
         // Table: top surface at z = 0.
@@ -301,64 +277,20 @@ impl CupStackingCell {
     /// Resolves the fixed roots, zeroes rapier's default damping, sets armature and couples
     /// the fingers. Must run before the first step (DOF indices shift when roots collapse).
     fn finish_multibodies(&mut self) {
+        let finger_mass_eff = 2.0 * omx::GRIPPER_INERTIA_KG_M2
+            / (omx::GRIPPER_GAP_PER_RAD_M * omx::GRIPPER_GAP_PER_RAD_M);
         for arm in [&self.leader, &self.follower] {
-            let Some(link) = self
-                .world
-                .multibody_joints
-                .rigid_body_link(arm.bodies[1])
-                .copied()
-            else {
-                continue;
-            };
-            let bodies = &self.world.bodies;
-            let Some(mb) = self
-                .world
-                .multibody_joints
-                .get_multibody_mut(link.multibody)
-            else {
-                continue;
-            };
-            mb.forward_kinematics(bodies, false);
-            let n = mb.ndofs();
-            mb.damping_mut().fill(0.0);
-            let mut link_ids = [0usize; 7];
-            for (k, b) in arm.bodies.iter().enumerate() {
-                link_ids[k] = mb
-                    .links()
-                    .find(|l| l.rigid_body_handle() == *b)
-                    .map_or(0, MultibodyLink::link_id);
-            }
-            let finger_mass_eff = 2.0 * omx::GRIPPER_INERTIA_KG_M2
-                / (omx::GRIPPER_GAP_PER_RAD_M * omx::GRIPPER_GAP_PER_RAD_M);
-            let assembly: Vec<usize> = link_ids
-                .iter()
-                .map(|&id| mb.link(id).map_or(0, MultibodyLink::assembly_id))
-                .collect();
-            let arm_arm = mb.armature_mut();
-            for k in 1..5 {
-                if assembly[k] < n {
-                    arm_arm[assembly[k]] = omx::ARM_ARMATURE_KG_M2 as f32;
-                }
-            }
+            let n = 5 + arm.finger_links;
             let per_link = 2.0 / arm.finger_links as f64;
-            for k in 5..5 + arm.finger_links {
-                if assembly[k] < n {
-                    arm_arm[assembly[k]] =
-                        (per_link * (finger_mass_eff - omx::LINK_MASS_KG[4])) as f32;
-                }
-            }
-            if arm.finger_links == 2 {
-                mb.add_dof_coupling(MultibodyDofCoupling {
-                    link1: link_ids[5],
-                    dof1: 0,
-                    axis1: 0,
-                    link2: link_ids[6],
-                    dof2: 0,
-                    axis2: 0,
-                    coeff: 1.0,
-                    offset: 0.0,
-                });
-            }
+            let armature: Vec<f64> = (0..n)
+                .map(|k| match k {
+                    0 => 0.0,
+                    1..=4 => omx::ARM_ARMATURE_KG_M2,
+                    _ => per_link * (finger_mass_eff - omx::LINK_MASS_KG[4]),
+                })
+                .collect();
+            let pair = (arm.finger_links == 2).then_some((arm.bodies[5], arm.bodies[6]));
+            physics::finish_arm_multibody(&mut self.world, &arm.bodies[..n], &armature, pair);
         }
     }
 
@@ -391,28 +323,7 @@ impl CupStackingCell {
 
     /// Reads the joint coordinate and velocity of one link of an arm.
     fn link_coord(&self, body: RigidBodyHandle) -> (f64, f64) {
-        let Some(link) = self.world.multibody_joints.rigid_body_link(body) else {
-            return (0.0, 0.0);
-        };
-        let Some(mb) = self.world.multibody_joints.get_multibody(link.multibody) else {
-            return (0.0, 0.0);
-        };
-        let Some(l) = mb.link(link.id) else {
-            return (0.0, 0.0);
-        };
-        let coords = l.joint().coords();
-        let locked = l.joint().data.locked_axes;
-        // The free axis: angular X for revolute, linear X for prismatic (joint frame).
-        let axis = if locked.contains(JointAxesMask::LIN_X) {
-            3
-        } else {
-            0
-        };
-        let vel = mb.joint_velocity(l);
-        (
-            f64::from(coords[axis]),
-            vel.iter().next().map_or(0.0, |v| f64::from(*v)),
-        )
+        physics::link_coord(&self.world, body)
     }
 
     /// Joint angles [rad] and velocities [rad/s] of an arm, joints 1–5 (Joint5 = gripper motor).
@@ -424,14 +335,12 @@ impl CupStackingCell {
             velocity[j] = v;
         }
         // s = travel of each finger inward; gap = open gap − (s_left + s_right).
-        let (sl, vl) = self.link_coord(arm.bodies[5]);
-        let (sr, vr) = if arm.finger_links == 2 {
-            self.link_coord(arm.bodies[6])
-        } else {
-            (sl, vl)
-        };
-        angle[4] = omx::GRIPPER_OPEN_RAD + (sl + sr) / omx::GRIPPER_GAP_PER_RAD_M;
-        velocity[4] = (vl + vr) / omx::GRIPPER_GAP_PER_RAD_M;
+        (angle[4], velocity[4]) = physics::gripper_reading(
+            &self.world,
+            &arm.bodies[5..5 + arm.finger_links],
+            omx::GRIPPER_OPEN_RAD,
+            omx::GRIPPER_GAP_PER_RAD_M,
+        );
     }
 
     /// Sets the joint torques [N·m] an arm's motors apply during the next step, clamped to the
@@ -458,53 +367,31 @@ impl CupStackingCell {
         let mut vel = [0.0; ARM_DOF];
         self.read(role, &mut angle, &mut vel);
         let arm = self.arm(role).clone();
-        for b in &arm.bodies {
-            if let Some(rb) = self.world.bodies.get_mut(*b) {
-                rb.reset_forces(false);
-                rb.reset_torques(false);
-            }
-        }
+        physics::reset_forces(&mut self.world, &arm.bodies[..5 + arm.finger_links]);
         // Plant friction (viscous) adds to the motor torque.
         let tau: [f64; ARM_DOF] =
             std::array::from_fn(|j| arm.torque_nm[j] - omx::VISCOUS_FRICTION_NM_S * vel[j]);
         // Revolute joints: the axis in world is the parent's rotation times the local axis.
         let axes_local = [Vector::Z, Vector::Y, Vector::Y, Vector::Y];
         for j in 0..4 {
-            let (parent, child) = (arm.bodies[j], arm.bodies[j + 1]);
-            let Some(p) = self.world.bodies.get(parent) else {
-                continue;
-            };
-            let axis = p.rotation() * axes_local[j];
-            let t = axis * tau[j] as f32;
-            if let Some(c) = self.world.bodies.get_mut(child) {
-                c.add_torque(t, true);
-            }
-            if let Some(p) = self.world.bodies.get_mut(parent) {
-                p.add_torque(-t, true);
-            }
+            physics::apply_joint_torque(
+                &mut self.world,
+                arm.bodies[j],
+                arm.bodies[j + 1],
+                axes_local[j],
+                tau[j],
+            );
         }
         // Gripper: each finger pushed inward with τ5 / (gap per rad) (twice that on a single
         // link that carries both fingers).
-        let force = tau[4] / omx::GRIPPER_GAP_PER_RAD_M * 2.0 / arm.finger_links as f64;
-        let wrist = arm.bodies[4];
-        let Some(w) = self.world.bodies.get(wrist) else {
-            return;
-        };
-        let inward_left = w.rotation() * Vector::new(0.0, -1.0, 0.0);
-        for (k, dir) in [(5, inward_left), (6, -inward_left)]
-            .into_iter()
-            .take(arm.finger_links)
-        {
-            let f = dir * force as f32;
-            let Some(c) = self.world.bodies.get_mut(arm.bodies[k]) else {
-                continue;
-            };
-            let at = c.center_of_mass();
-            c.add_force(f, true);
-            if let Some(w) = self.world.bodies.get_mut(wrist) {
-                w.add_force_at_point(-f, at, true);
-            }
-        }
+        physics::apply_finger_forces(
+            &mut self.world,
+            arm.bodies[4],
+            &arm.bodies[5..5 + arm.finger_links],
+            Vector::new(0.0, -1.0, 0.0),
+            tau[4],
+            omx::GRIPPER_GAP_PER_RAD_M,
+        );
     }
 
     /// Advances the world by one 1 ms step with the torques last set.
@@ -567,10 +454,7 @@ impl CupStackingCell {
     }
 
     fn touching(&self, a: ColliderHandle, b: ColliderHandle) -> bool {
-        self.world
-            .narrow_phase
-            .contact_pair(a, b)
-            .is_some_and(ContactPair::has_any_active_contact)
+        physics::touching(&self.world, a, b)
     }
 
     /// Whether each follower finger touches the cup (left, right).
@@ -874,5 +758,41 @@ mod cup_tests {
             (comp - expected).abs() < 0.2 * expected,
             "compression {comp} vs {expected}"
         );
+    }
+}
+
+impl crate::cell::Cell for CupStackingCell {
+    fn spec(&self) -> &RobotSpec {
+        &self.spec
+    }
+    fn time_s(&self) -> f64 {
+        CupStackingCell::time_s(self)
+    }
+    fn read_joints(&self, role: Role, angle: &mut [f64], velocity: &mut [f64]) {
+        let (mut q, mut v) = ([0.0; ARM_DOF], [0.0; ARM_DOF]);
+        self.read(role, &mut q, &mut v);
+        angle[..ARM_DOF].copy_from_slice(&q);
+        velocity[..ARM_DOF].copy_from_slice(&v);
+    }
+    fn set_joint_torques(&mut self, role: Role, torque_nm: &[f64]) {
+        let t: [f64; ARM_DOF] = std::array::from_fn(|j| torque_nm[j]);
+        self.set_torques(role, &t);
+    }
+    fn step_world(&mut self) {
+        self.step();
+    }
+    fn gravity_model_nm(&self, angle: &[f64], out: &mut [f64]) {
+        let g = omx::gravity_torque_nm(&[angle[0], angle[1], angle[2], angle[3]], 9.81);
+        out[..4].copy_from_slice(&g);
+        out[4] = 0.0;
+    }
+    fn nominal_inertia_kg_m2(&self) -> Vec<f64> {
+        omx::NOMINAL_INERTIA_KG_M2.to_vec()
+    }
+    fn viscous_friction_nm_s(&self) -> f64 {
+        omx::VISCOUS_FRICTION_NM_S
+    }
+    fn gripper_contact(&self) -> bool {
+        self.fingers_on_cup().iter().any(|b| *b)
     }
 }

@@ -1,0 +1,447 @@
+//! The simulated operator of the sponge cell: one person driving both ALPHA-α leaders — grab
+//! the sponge's ends with both hands, lift it, twist the hands in opposite directions, hold —
+//! squeezing with the grip the instruction asks for.
+//!
+//! The same human model as the cup operator (`operator`): per joint an impedance hand
+//! `τ = K·(q_d(t) − q_l) − D·q̇_l` on a minimum-jerk reference between inverse-kinematics
+//! waypoints, tremor, per-episode variation of timing, path, twist angle and grip from the seed;
+//! each gripper closes at a steady speed until the fingers are felt to stop on the sponge, then
+//! squeezes with the intended torque. The script moves on from closing only once both grips are
+//! felt to settle, and while twisting it squeezes harder (up to the top of its intent's range)
+//! when it feels a grip give (the gripper opening as the sponge turns in the fingers).
+
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
+use crate::cell::TeleopOperator;
+use crate::operator::GripIntent;
+use crate::physics::min_jerk;
+use crate::sponge::{SpongeLayout, to_base_frame};
+
+/// Instructions the sponge operator is calibrated with (soft, strong).
+pub const SPONGE_INSTRUCTIONS: [&str; 2] = ["softly twist the sponge", "strongly twist the sponge"];
+
+/// Operator parameters (the defaults are what the calibration was done with).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BimanualParams {
+    /// Bandwidth of each hand on its coupled pair [rad/s].
+    pub hand_bandwidth_rad_s: f64,
+    /// Damping ratio of the hands [–].
+    pub hand_damping_ratio: f64,
+    /// Soft grip torque range at joint7 [N·m].
+    pub soft_grip_nm: (f64, f64),
+    /// Strong grip torque range at joint7 [N·m].
+    pub strong_grip_nm: (f64, f64),
+    /// Range of the twist each hand turns (joint6) [rad].
+    pub twist_rad: (f64, f64),
+    /// Tremor amplitude on the arm reference [rad].
+    pub tremor_rad: f64,
+    /// Tremor of the grip torque, relative [–].
+    pub grip_tremor: f64,
+}
+
+impl Default for BimanualParams {
+    fn default() -> Self {
+        Self {
+            hand_bandwidth_rad_s: 12.0,
+            hand_damping_ratio: 0.9,
+            soft_grip_nm: (0.062, 0.088),
+            strong_grip_nm: (0.19, 0.25),
+            twist_rad: (0.42, 0.52),
+            tremor_rad: 0.001,
+            grip_tremor: 0.03,
+        }
+    }
+}
+
+/// Speed at which the operator closes a gripper in free space [rad/s of joint7].
+pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
+/// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
+pub const CLOSE_GAIN_NM_S: f64 = 0.05;
+/// A felt opening of the gripper this far below where it settled means the grip gives [rad].
+pub const GIVE_RAD: f64 = 0.08;
+
+/// Script phases, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum SpongePhase {
+    /// Hold still at the start.
+    Settle,
+    /// Move above and behind the sponge's ends, opening the grippers.
+    Reach,
+    /// Down to the sponge's height behind its ends.
+    PreGrasp,
+    /// Forward around the ends.
+    Approach,
+    /// Close until both grips are felt to settle.
+    Close,
+    /// Lift the sponge.
+    Lift,
+    /// Turn the hands in opposite directions.
+    Twist,
+    /// Hold the twist.
+    Hold,
+    /// Script finished (keeps holding).
+    Done,
+}
+
+impl SpongePhase {
+    /// Name for progress displays.
+    pub fn name(self) -> &'static str {
+        match self {
+            SpongePhase::Settle => "settle",
+            SpongePhase::Reach => "reach",
+            SpongePhase::PreGrasp => "pre-grasp",
+            SpongePhase::Approach => "approach",
+            SpongePhase::Close => "close",
+            SpongePhase::Lift => "lift",
+            SpongePhase::Twist => "twist",
+            SpongePhase::Hold => "hold",
+            SpongePhase::Done => "done",
+        }
+    }
+}
+
+/// The bimanual simulated operator.
+#[derive(Debug, Clone)]
+pub struct BimanualOperator {
+    intent: GripIntent,
+    grip_nm: [f64; 2],
+    grip_max_nm: f64,
+    params: BimanualParams,
+    stiffness: [f64; REVOLUTE_JOINTS],
+    damping: [f64; REVOLUTE_JOINTS],
+    gripper_k: f64,
+    gripper_d: f64,
+    waypoints: Vec<(SpongePhase, [[f64; REVOLUTE_JOINTS]; 2], f64)>,
+    phase_index: usize,
+    phase_start_s: f64,
+    from: [[f64; REVOLUTE_JOINTS]; 2],
+    tremor_phase: [[f64; ARM_JOINTS]; 2],
+    tremor_hz: [[f64; ARM_JOINTS]; 2],
+    stall_s: [f64; 2],
+    contact_felt: [bool; 2],
+    settled_angle: [Option<f64>; 2],
+    boost: [f64; 2],
+}
+
+impl BimanualOperator {
+    /// Reads the intended grip from an instruction such as "softly twist the sponge"; unknown
+    /// wording is an error that names the valid forms.
+    pub fn intent_from_instruction(text: &str) -> Result<GripIntent, String> {
+        GripIntent::from_instruction_with_examples(text, SPONGE_INSTRUCTIONS)
+    }
+
+    /// Plans the script for a layout. `inertia` are the controller's nominal inertias of one
+    /// arm [kg·m²] and `force_gain` its Kf (the hands are tuned to the coupled pairs).
+    pub fn new(
+        intent: GripIntent,
+        layout: &SpongeLayout,
+        seed: u64,
+        params: BimanualParams,
+        inertia: &[f64],
+        force_gain: f64,
+    ) -> Result<Self, String> {
+        if inertia.len() < ARM_JOINTS {
+            return Err(format!(
+                "operator: {} nominal inertias given, an ALPHA-α arm has {ARM_JOINTS} joints",
+                inertia.len()
+            ));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0B1_3A7E);
+        let (lo, hi) = match intent {
+            GripIntent::Soft => params.soft_grip_nm,
+            GripIntent::Strong => params.strong_grip_nm,
+        };
+        let base_grip = rng.random_range(lo..hi);
+        let grip_nm = [0, 1].map(|_| (base_grip * rng.random_range(0.96..1.04)).clamp(lo, hi));
+        let w = params.hand_bandwidth_rad_s;
+        let kf = force_gain.max(1e-3);
+        let stiffness = std::array::from_fn(|j| w * w * 2.0 * inertia[j] / kf);
+        let damping =
+            std::array::from_fn(|j| 2.0 * params.hand_damping_ratio * w * 2.0 * inertia[j] / kf);
+        let gw = 2.0 * w;
+        let gripper_k = gw * gw * 2.0 * inertia[6] / kf;
+        let gripper_d = 2.0 * gw * 2.0 * inertia[6] / kf;
+        let twist = rng.random_range(params.twist_rad.0..params.twist_rad.1);
+
+        let mut jitter = |m: f64| {
+            Vector3::new(
+                rng.random_range(-m..m),
+                rng.random_range(-m..m),
+                rng.random_range(-m..m) * 0.3,
+            )
+        };
+        // Per phase: (grip-point offset in the arm's base frame, hand roll, duration).
+        let forward = Vector3::x();
+        let up = Vector3::z();
+        let plan: Vec<(SpongePhase, [Vector3<f64>; 2], f64, f64)> = vec![
+            (
+                SpongePhase::Reach,
+                [0, 1].map(|_| -0.08 * forward + 0.07 * up + jitter(0.01)),
+                0.0,
+                1.3,
+            ),
+            (
+                SpongePhase::PreGrasp,
+                [0, 1].map(|_| -0.075 * forward + jitter(0.004)),
+                0.0,
+                0.9,
+            ),
+            (SpongePhase::Approach, [0.002 * forward; 2], 0.0, 0.9),
+            (SpongePhase::Close, [0.002 * forward; 2], 0.0, 0.6),
+            (
+                SpongePhase::Lift,
+                [0.002 * forward + 0.10 * up; 2],
+                0.0,
+                1.0,
+            ),
+            (
+                SpongePhase::Twist,
+                [0.002 * forward + 0.10 * up; 2],
+                twist,
+                1.0,
+            ),
+            (
+                SpongePhase::Hold,
+                [0.002 * forward + 0.10 * up; 2],
+                twist,
+                1.5,
+            ),
+        ];
+        let mut waypoints = vec![(SpongePhase::Settle, [[0.0; REVOLUTE_JOINTS]; 2], 0.3)];
+        // The lift jitters the same for both hands (one person lifting one sponge).
+        let lift_jitter = jitter(0.004);
+        for (phase, offsets, roll, duration) in plan {
+            let mut q = [[0.0; REVOLUTE_JOINTS]; 2];
+            for arm in 0..2 {
+                let grip = to_base_frame(arm, &layout.grip_point_m(arm));
+                let mut p = grip + offsets[arm];
+                if phase >= SpongePhase::Lift {
+                    p += Vector3::new(0.0, 0.0, lift_jitter.z);
+                }
+                q[arm] = alpha::inverse_kinematics(&p, 0.0, roll).ok_or_else(|| {
+                    format!("operator: waypoint {p:?} of arm {arm} for {phase:?} is out of reach")
+                })?;
+            }
+            let scale = rng.random_range(0.88..1.12);
+            waypoints.push((phase, q, duration * scale));
+        }
+        let tremor_phase = std::array::from_fn(|_| {
+            std::array::from_fn(|_| rng.random_range(0.0..std::f64::consts::TAU))
+        });
+        let tremor_hz =
+            std::array::from_fn(|_| std::array::from_fn(|_| rng.random_range(8.0..12.0)));
+        Ok(Self {
+            intent,
+            grip_nm,
+            grip_max_nm: hi,
+            params,
+            stiffness,
+            damping,
+            gripper_k,
+            gripper_d,
+            waypoints,
+            phase_index: 0,
+            phase_start_s: 0.0,
+            from: [[0.0; REVOLUTE_JOINTS]; 2],
+            tremor_phase,
+            tremor_hz,
+            stall_s: [0.0; 2],
+            contact_felt: [false; 2],
+            settled_angle: [None; 2],
+            boost: [1.0; 2],
+        })
+    }
+
+    /// The intended grip.
+    pub fn intent(&self) -> GripIntent {
+        self.intent
+    }
+
+    /// The grip torque each hand aims for in this episode [N·m] (left, right).
+    pub fn grip_targets_nm(&self) -> [f64; 2] {
+        self.grip_nm
+    }
+
+    /// Current phase.
+    pub fn phase(&self) -> SpongePhase {
+        self.waypoints
+            .get(self.phase_index)
+            .map_or(SpongePhase::Done, |w| w.0)
+    }
+
+    fn gripper_open(&self, angle: f64, velocity: f64) -> f64 {
+        (self.gripper_k * (1.3 - angle) - self.gripper_d * velocity).clamp(-0.15, 0.15)
+    }
+
+    /// The squeeze of one hand this tick [N·m].
+    fn squeeze(
+        &mut self,
+        arm: usize,
+        t_s: f64,
+        angle: f64,
+        velocity: f64,
+        phase: SpongePhase,
+    ) -> f64 {
+        let tremor = 1.0
+            + self.params.grip_tremor
+                * (std::f64::consts::TAU * self.tremor_hz[arm][6] * t_s
+                    + self.tremor_phase[arm][6])
+                    .sin();
+        if angle > alpha::GRIPPER_OPEN_RAD + 1.0 && velocity < 0.2 {
+            self.contact_felt[arm] = true;
+        }
+        if phase >= SpongePhase::Lift && self.settled_angle[arm].is_none() {
+            self.settled_angle[arm] = Some(angle);
+        }
+        // Feeling the grip give while twisting: squeeze harder, up to the intent's ceiling.
+        if phase >= SpongePhase::Twist
+            && self.settled_angle[arm].is_some_and(|settled| angle < settled - GIVE_RAD)
+        {
+            self.boost[arm] = (self.boost[arm] + 0.5e-3).min(self.grip_max_nm / self.grip_nm[arm]);
+        }
+        let push = if self.contact_felt[arm] {
+            f64::INFINITY
+        } else {
+            CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity)
+        };
+        push.min(self.grip_nm[arm] * self.boost[arm] * tremor)
+    }
+}
+
+impl TeleopOperator for BimanualOperator {
+    fn hand_torques(
+        &mut self,
+        t_s: f64,
+        angle: &[f64],
+        velocity: &[f64],
+        dt_s: f64,
+        out: &mut [f64],
+    ) {
+        let phase = self.phase();
+        let (goal, duration) = self
+            .waypoints
+            .get(self.phase_index)
+            .map_or((self.from, f64::INFINITY), |w| (w.1, w.2));
+        let s = if duration.is_finite() {
+            min_jerk((t_s - self.phase_start_s) / duration)
+        } else {
+            1.0
+        };
+        for (arm, goal) in goal.iter().enumerate() {
+            let o = arm * ARM_JOINTS;
+            for j in 0..REVOLUTE_JOINTS {
+                let tremor = self.params.tremor_rad
+                    * (std::f64::consts::TAU * self.tremor_hz[arm][j] * t_s
+                        + self.tremor_phase[arm][j])
+                        .sin();
+                let qd = self.from[arm][j] + s * (goal[j] - self.from[arm][j]) + tremor;
+                out[o + j] =
+                    self.stiffness[j] * (qd - angle[o + j]) - self.damping[j] * velocity[o + j];
+            }
+            let (ga, gv) = (angle[o + 6], velocity[o + 6]);
+            out[o + 6] = if phase >= SpongePhase::Close {
+                self.squeeze(arm, t_s, ga, gv, phase)
+            } else {
+                self.contact_felt[arm] = false;
+                self.gripper_open(ga, gv)
+            };
+        }
+        let elapsed = t_s - self.phase_start_s;
+        let done = match phase {
+            SpongePhase::Close => {
+                for arm in 0..2 {
+                    let o = arm * ARM_JOINTS;
+                    let stalled = velocity[o + 6].abs() < 0.05
+                        && angle[o + 6] > alpha::GRIPPER_OPEN_RAD + 1.5;
+                    self.stall_s[arm] = if stalled {
+                        self.stall_s[arm] + dt_s
+                    } else {
+                        0.0
+                    };
+                }
+                elapsed >= duration && self.stall_s.iter().all(|s| *s > 0.25) || elapsed > 4.0
+            }
+            SpongePhase::Done => false,
+            _ => elapsed >= duration,
+        };
+        if done {
+            self.from = goal;
+            self.phase_index += 1;
+            self.phase_start_s = t_s;
+        }
+    }
+
+    fn phase_name(&self) -> &'static str {
+        self.phase().name()
+    }
+
+    fn finished(&self) -> bool {
+        self.phase() == SpongePhase::Done
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sponge_instructions_map_to_intent_and_errors_name_the_valid_forms() {
+        assert_eq!(
+            BimanualOperator::intent_from_instruction("softly twist the sponge"),
+            Ok(GripIntent::Soft)
+        );
+        assert_eq!(
+            BimanualOperator::intent_from_instruction("Strongly twist the sponge"),
+            Ok(GripIntent::Strong)
+        );
+        let e = BimanualOperator::intent_from_instruction("twist the sponge").expect_err("no grip");
+        assert!(
+            e.contains("softly twist the sponge") && e.contains("strongly twist the sponge"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn plans_vary_per_seed_within_the_intent_range() {
+        let inertia = alpha::NOMINAL_INERTIA_KG_M2;
+        let p = BimanualParams::default();
+        let plan = |intent, seed| {
+            BimanualOperator::new(
+                intent,
+                &SpongeLayout::from_seed(seed),
+                seed,
+                p,
+                &inertia,
+                1.0,
+            )
+            .expect("plan")
+        };
+        let (a, b, s) = (
+            plan(GripIntent::Soft, 1),
+            plan(GripIntent::Soft, 2),
+            plan(GripIntent::Strong, 1),
+        );
+        assert_ne!(a.grip_targets_nm(), b.grip_targets_nm());
+        for g in a.grip_targets_nm() {
+            assert!((p.soft_grip_nm.0..=p.soft_grip_nm.1).contains(&g));
+        }
+        for g in s.grip_targets_nm() {
+            assert!((p.strong_grip_nm.0..=p.strong_grip_nm.1).contains(&g));
+        }
+        assert_eq!(a.phase(), SpongePhase::Settle);
+        assert!(
+            BimanualOperator::new(
+                GripIntent::Soft,
+                &SpongeLayout::from_seed(1),
+                1,
+                p,
+                &[0.01; 3],
+                1.0
+            )
+            .is_err()
+        );
+    }
+}
