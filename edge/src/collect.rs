@@ -12,10 +12,14 @@ use std::time::Instant;
 use bilat_schemas::SCHEMA_VERSION;
 use bilat_schemas::keys::RobotId;
 use bilat_schemas::msg::EpisodeMeta;
-use bilat_sim::camera::{Renderer, cup_cell_cameras};
+use bilat_schemas::robot::{JointKind, RobotSpec};
+use bilat_sim::bimanual::{BimanualOperator, BimanualParams};
+use bilat_sim::camera::{Camera, Renderer, cup_cell_cameras};
+use bilat_sim::cell::{Cell, StageTracker, TeleopOperator};
 use bilat_sim::omx;
-use bilat_sim::operator::{GripIntent, Operator, OperatorParams, Phase};
-use bilat_sim::stages::{CupStages, STAGE_NAMES};
+use bilat_sim::operator::{GripIntent, Operator, OperatorParams};
+use bilat_sim::sponge::{SpongeTwistingCell, sponge_cell_cameras};
+use bilat_sim::stages::{CupStages, SPONGE_STAGE_NAMES, STAGE_NAMES, SpongeStages};
 use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
 
 use crate::EdgeError;
@@ -28,6 +32,8 @@ use crate::recorder::{JointSample, Recorder, RecorderConfig, RecordingSummary, T
 pub enum Task {
     /// Unimanual cup stacking on an OpenManipulator-X.
     CupStacking,
+    /// Bimanual sponge twisting on ALPHA-α (two 6-DOF + gripper arms).
+    SpongeTwisting,
 }
 
 impl Task {
@@ -35,6 +41,48 @@ impl Task {
     pub fn name(self) -> &'static str {
         match self {
             Task::CupStacking => "cup-stacking",
+            Task::SpongeTwisting => "sponge-twisting",
+        }
+    }
+
+    /// The robot of the task's cell.
+    pub fn spec(self) -> RobotSpec {
+        match self {
+            Task::CupStacking => RobotSpec::open_manipulator_x(),
+            Task::SpongeTwisting => RobotSpec::alpha_alpha(),
+        }
+    }
+
+    /// Stage names in order.
+    pub fn stage_names(self) -> &'static [&'static str] {
+        match self {
+            Task::CupStacking => &STAGE_NAMES,
+            Task::SpongeTwisting => &SPONGE_STAGE_NAMES,
+        }
+    }
+
+    /// The cell's cameras (names as in the spec).
+    pub fn cameras(self) -> Vec<Camera> {
+        match self {
+            Task::CupStacking => cup_cell_cameras(),
+            Task::SpongeTwisting => sponge_cell_cameras(),
+        }
+    }
+
+    /// The grip the simulated operator reads from an instruction; the error names the forms it
+    /// understands for this task.
+    pub fn intent(self, instruction: &str) -> Result<GripIntent, String> {
+        match self {
+            Task::CupStacking => GripIntent::from_instruction(instruction),
+            Task::SpongeTwisting => BimanualOperator::intent_from_instruction(instruction),
+        }
+    }
+
+    /// What `collect` prints for a successful episode ("stacked the cup").
+    pub fn success_text(self) -> &'static str {
+        match self {
+            Task::CupStacking => "stacked the cup",
+            Task::SpongeTwisting => "twisted the sponge",
         }
     }
 }
@@ -90,8 +138,10 @@ impl CollectConfig {
     /// Checks everything that can be checked before any simulation runs, including that the
     /// simulated operator understands the instruction.
     pub fn validate(&self) -> Result<GripIntent, EdgeError> {
-        let intent =
-            GripIntent::from_instruction(&self.instruction).map_err(EdgeError::Instruction)?;
+        let intent = self
+            .task
+            .intent(&self.instruction)
+            .map_err(EdgeError::Instruction)?;
         self.validate_cell()?;
         Ok(intent)
     }
@@ -125,7 +175,7 @@ impl CollectConfig {
                 self.controller.period_s
             )));
         }
-        self.controller.validate(ARM_DOF)?;
+        self.controller.validate(self.task.spec().dof())?;
         Ok(())
     }
 
@@ -162,8 +212,10 @@ fn slug(text: &str) -> String {
 pub struct EpisodeOutcome {
     /// Seed.
     pub seed: u64,
+    /// Stage names of the task, in order.
+    pub stage_names: &'static [&'static str],
     /// Sim time each stage was reached [s].
-    pub stages: [Option<f64>; 3],
+    pub stages: Vec<Option<f64>>,
     /// All stages reached.
     pub success: bool,
     /// Grasp window [s].
@@ -181,18 +233,18 @@ pub struct EpisodeOutcome {
 /// Bilateral fidelity figures of one episode.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
 pub struct Fidelity {
-    /// RMS of θ_l − θ_f over the arm joints while the gripper is not in contact [rad].
+    /// RMS of θ_l − θ_f over the arm joints while no gripper is in contact [rad].
     pub free_motion_rms_rad: f64,
     /// Largest |θ_l − θ_f| of an arm joint at any time [rad].
     pub max_position_error_rad: f64,
-    /// Mean |τ_l + τ_f| of the gripper in the grasp window [N·m].
+    /// Mean |τ_l + τ_f| of the grippers in the grasp window [N·m].
     pub grasp_force_error_nm: f64,
-    /// Mean follower gripper torque in the grasp window [N·m].
+    /// Mean follower gripper torque in the grasp window (over all grippers) [N·m].
     pub grasp_torque_nm: f64,
 }
 
 /// Progress callback: (episode index, sim time, phase).
-pub type Progress<'a> = &'a dyn Fn(usize, f64, Phase);
+pub type Progress<'a> = &'a dyn Fn(usize, f64, &str);
 
 /// Runs one teleoperated episode and records it.
 pub fn run_episode(
@@ -210,23 +262,88 @@ pub fn run_episode(
             path.display()
         )));
     }
-    let mut cell = CupStackingCell::new(seed);
+    match cfg.task {
+        Task::CupStacking => {
+            let cell = CupStackingCell::new(seed);
+            let operator = Operator::new(
+                intent,
+                &cell.layout(),
+                seed,
+                OperatorParams::default(),
+                &omx::NOMINAL_INERTIA_KG_M2,
+                cfg.controller.force_gain,
+            )
+            .map_err(EdgeError::Sim)?;
+            let episode = Episode { index, seed, path };
+            run_teleop(
+                cfg,
+                episode,
+                cell,
+                operator,
+                CupStages::default(),
+                zenoh,
+                progress,
+            )
+        }
+        Task::SpongeTwisting => {
+            let cell = SpongeTwistingCell::new(seed);
+            let inertia = cell.nominal_inertia_kg_m2();
+            let operator = BimanualOperator::new(
+                intent,
+                &cell.layout(),
+                seed,
+                BimanualParams::default(),
+                &inertia,
+                cfg.controller.force_gain,
+            )
+            .map_err(EdgeError::Sim)?;
+            let episode = Episode { index, seed, path };
+            run_teleop(
+                cfg,
+                episode,
+                cell,
+                operator,
+                SpongeStages::default(),
+                zenoh,
+                progress,
+            )
+        }
+    }
+}
+
+/// Which episode of a run.
+struct Episode {
+    index: usize,
+    seed: u64,
+    path: PathBuf,
+}
+
+/// The teleoperation loop, the same for every cell: read both roles, 4ch control of every joint
+/// (one controller over the spec's joints), the operator's hands on the leaders, record, step,
+/// detect stages.
+fn run_teleop<C, O, S>(
+    cfg: &CollectConfig,
+    episode: Episode,
+    mut cell: C,
+    mut operator: O,
+    mut stages: S,
+    zenoh: Option<zenoh::Session>,
+    progress: Progress<'_>,
+) -> Result<EpisodeOutcome, EdgeError>
+where
+    C: Cell,
+    O: TeleopOperator,
+    S: StageTracker<C>,
+{
+    let Episode { index, seed, path } = episode;
     let spec = cell.spec().clone();
+    let n = spec.dof();
     let mut controller = BilateralController::new(
         &cfg.controller,
-        &omx::NOMINAL_INERTIA_KG_M2,
-        omx::VISCOUS_FRICTION_NM_S,
+        &cell.nominal_inertia_kg_m2(),
+        cell.viscous_friction_nm_s(),
     )?;
-    let mut operator = Operator::new(
-        intent,
-        &cell.layout(),
-        seed,
-        OperatorParams::default(),
-        &omx::NOMINAL_INERTIA_KG_M2,
-        cfg.controller.force_gain,
-    )
-    .map_err(EdgeError::Sim)?;
-    let cameras = cup_cell_cameras();
+    let cameras = cfg.task.cameras();
     let mut renderer = Renderer::new(&cell, cfg.camera_width, cfg.camera_height);
     let recorder = Recorder::start(
         RecorderConfig::new(path, cfg.robot_id.clone(), spec.clone()),
@@ -247,44 +364,36 @@ pub fn run_episode(
 
     let ticks_per_frame = (1.0 / (cfg.camera_rate_hz * cfg.controller.period_s)).round() as u64;
     let max_ticks = (cfg.max_duration_s / STEP_S) as u64;
-    let mut stages = CupStages::default();
-    let (mut ql, mut vl, mut qf, mut vf) = (
-        [0.0; ARM_DOF],
-        [0.0; ARM_DOF],
-        [0.0; ARM_DOF],
-        [0.0; ARM_DOF],
-    );
+    // Every per-joint buffer is allocated once, here.
+    let zeros = vec![0.0; n];
+    let (mut ql, mut vl, mut qf, mut vf) =
+        (zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone());
+    let (mut gl, mut gf, mut hand) = (zeros.clone(), zeros.clone(), zeros.clone());
+    let (mut leader_tau, mut follower_tau) = (zeros.clone(), zeros);
     let mut done_since: Option<u64> = None;
-    let mut fid = FidelityAcc::default();
+    let mut fid = FidelityAcc::new(&spec);
     for tick in 0..max_ticks {
         let t = tick as f64 * STEP_S;
-        cell.read(Role::Leader, &mut ql, &mut vl);
-        cell.read(Role::Follower, &mut qf, &mut vf);
-        let gl = gravity(&ql);
-        let gf = gravity(&qf);
+        cell.read_joints(Role::Leader, &mut ql, &mut vl);
+        cell.read_joints(Role::Follower, &mut qf, &mut vf);
+        cell.gravity_model_nm(&ql, &mut gl);
+        cell.gravity_model_nm(&qf, &mut gf);
         let cmd = controller.tick(&ql, &qf, &gl, &gf);
         let l = *controller.leader.state();
         let f = *controller.follower.state();
-        let lv: [f64; ARM_DOF] = std::array::from_fn(|j| l.velocity[j]);
-        let hand = operator.hand_torque(t, &ql, &lv, STEP_S);
-        let leader_tau: [f64; ARM_DOF] = std::array::from_fn(|j| cmd.leader[j] + hand[j]);
-        let follower_tau: [f64; ARM_DOF] = std::array::from_fn(|j| cmd.follower[j]);
-        cell.set_torques(Role::Leader, &leader_tau);
-        cell.set_torques(Role::Follower, &follower_tau);
+        operator.hand_torques(t, &ql, &l.velocity[..n], STEP_S, &mut hand);
+        for j in 0..n {
+            leader_tau[j] = cmd.leader[j] + hand[j];
+            follower_tau[j] = cmd.follower[j];
+        }
+        cell.set_joint_torques(Role::Leader, &leader_tau);
+        cell.set_joint_torques(Role::Follower, &follower_tau);
 
         let stamp_ns = tick * 1_000_000;
         tap.send(TapMsg::Joints {
             stamp_ns,
-            leader: JointSample::from_slices(
-                &l.angle[..ARM_DOF],
-                &l.velocity[..ARM_DOF],
-                &l.torque[..ARM_DOF],
-            ),
-            follower: JointSample::from_slices(
-                &f.angle[..ARM_DOF],
-                &f.velocity[..ARM_DOF],
-                &f.torque[..ARM_DOF],
-            ),
+            leader: JointSample::from_slices(&l.angle[..n], &l.velocity[..n], &l.torque[..n]),
+            follower: JointSample::from_slices(&f.angle[..n], &f.velocity[..n], &f.torque[..n]),
         })?;
         if tick % ticks_per_frame == 0 {
             for (k, cam) in cameras.iter().enumerate() {
@@ -299,23 +408,23 @@ pub fn run_episode(
                 })?;
             }
         }
-        let in_grasp = stages.grasp_start_s.is_some() && stages.grasp_end_s.is_none();
-        let touching = cell.fingers_on_cup().iter().any(|b| *b);
+        let (grasp_start, grasp_end) = stages.grasp_window_s();
+        let in_grasp = grasp_start.is_some() && grasp_end.is_none();
         fid.add(
-            &l.angle,
-            &f.angle,
-            l.torque[4],
-            f.torque[4],
-            touching,
+            &l.angle[..n],
+            &f.angle[..n],
+            &l.torque[..n],
+            &f.torque[..n],
+            cell.gripper_contact(),
             in_grasp,
         );
 
-        cell.step();
+        cell.step_world();
         stages.update(&cell);
         if tick % 100 == 0 {
-            progress(index, t, operator.phase());
+            progress(index, t, operator.phase_name());
         }
-        if operator.phase() == Phase::Done {
+        if operator.finished() {
             let since = *done_since.get_or_insert(tick);
             if tick - since > 300 {
                 break;
@@ -332,9 +441,10 @@ pub fn run_episode(
     let recording = recorder.finish()?;
     Ok(EpisodeOutcome {
         seed,
-        stages: stages.reached_s,
-        success: stages.success(),
-        grasp_s: stages.grasp_start_s.zip(grasp_end),
+        stage_names: stages.names(),
+        stages: stages.reached_s(),
+        success: stages.all_reached(),
+        grasp_s: stages.grasp_window_s().0.zip(grasp_end),
         duration_s,
         wall_s: wall.elapsed().as_secs_f64(),
         fidelity: fid.finish(),
@@ -367,9 +477,14 @@ pub fn start_meta(
         camera_height: cfg.camera_height as u32,
         robot_spec_json: to_json(spec)?,
         controller_config_json: to_json(&cfg.controller)?,
-        stage_names: STAGE_NAMES.iter().map(|s| (*s).to_owned()).collect(),
-        stage_reached: vec![false; 3],
-        stage_time_s: vec![f64::NAN; 3],
+        stage_names: cfg
+            .task
+            .stage_names()
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect(),
+        stage_reached: vec![false; cfg.task.stage_names().len()],
+        stage_time_s: vec![f64::NAN; cfg.task.stage_names().len()],
         success: false,
         duration_s: 0.0,
         grasp_start_s: f64::NAN,
@@ -379,18 +494,20 @@ pub fn start_meta(
 
 /// Fills the outcome of an episode into its metadata (`finished = true`); returns the end of
 /// the grasp window (the episode's end when the grip was never released).
-pub fn finish_meta(meta: &mut EpisodeMeta, stages: &CupStages, duration_s: f64) -> Option<f64> {
-    for k in 0..3 {
-        meta.stage_reached[k] = stages.reached_s[k].is_some();
-        meta.stage_time_s[k] = stages.reached_s[k].unwrap_or(f64::NAN);
-    }
-    meta.success = stages.success();
+pub fn finish_meta<C: ?Sized, S: StageTracker<C> + ?Sized>(
+    meta: &mut EpisodeMeta,
+    stages: &S,
+    duration_s: f64,
+) -> Option<f64> {
+    let reached = stages.reached_s();
+    meta.stage_reached = reached.iter().map(Option::is_some).collect();
+    meta.stage_time_s = reached.iter().map(|t| t.unwrap_or(f64::NAN)).collect();
+    meta.success = stages.all_reached();
     meta.finished = true;
     meta.duration_s = duration_s;
-    let grasp_end = stages
-        .grasp_end_s
-        .or(stages.grasp_start_s.map(|_| duration_s));
-    meta.grasp_start_s = stages.grasp_start_s.unwrap_or(f64::NAN);
+    let (start, end) = stages.grasp_window_s();
+    let grasp_end = end.or(start.map(|_| duration_s));
+    meta.grasp_start_s = start.unwrap_or(f64::NAN);
     meta.grasp_end_s = grasp_end.unwrap_or(f64::NAN);
     grasp_end
 }
@@ -407,6 +524,9 @@ pub fn gravity(angle: &[f64; ARM_DOF]) -> [f64; ARM_DOF] {
 
 #[derive(Debug, Default)]
 struct FidelityAcc {
+    /// Stream indices of arm joints and of grippers.
+    arm_joints: Vec<usize>,
+    grippers: Vec<usize>,
     free_sq: f64,
     free_n: u64,
     max_err: f64,
@@ -416,16 +536,27 @@ struct FidelityAcc {
 }
 
 impl FidelityAcc {
+    fn new(spec: &RobotSpec) -> Self {
+        let kinds: Vec<JointKind> = spec.joints().map(|j| j.kind).collect();
+        Self {
+            arm_joints: (0..kinds.len())
+                .filter(|&i| kinds[i] == JointKind::Revolute)
+                .collect(),
+            grippers: spec.gripper_indices(),
+            ..Self::default()
+        }
+    }
+
     fn add(
         &mut self,
         ql: &[f64],
         qf: &[f64],
-        tau_l5: f64,
-        tau_f5: f64,
+        tau_l: &[f64],
+        tau_f: &[f64],
         touching: bool,
         in_grasp: bool,
     ) {
-        for j in 0..4 {
+        for &j in &self.arm_joints {
             let e = ql[j] - qf[j];
             self.max_err = self.max_err.max(e.abs());
             if !touching {
@@ -434,9 +565,11 @@ impl FidelityAcc {
             }
         }
         if in_grasp {
-            self.force_err += (tau_l5 + tau_f5).abs();
-            self.torque += tau_f5;
-            self.grasp_n += 1;
+            for &g in &self.grippers {
+                self.force_err += (tau_l[g] + tau_f[g]).abs();
+                self.torque += tau_f[g];
+                self.grasp_n += 1;
+            }
         }
     }
 

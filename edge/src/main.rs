@@ -30,7 +30,8 @@ struct CellArgs {
     /// Task to run.
     #[arg(long, value_enum, default_value = "cup-stacking")]
     task: Task,
-    /// The instruction, e.g. "softly grasp the cup" or "strongly grasp the cup".
+    /// The instruction, e.g. "softly grasp the cup" / "strongly grasp the cup" (cup-stacking),
+    /// "softly twist the sponge" / "strongly twist the sponge" (sponge-twisting).
     #[arg(long)]
     instruction: String,
     /// Robot id used in Zenoh key expressions (bilat/<robot-id>/...).
@@ -158,8 +159,12 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Benchmark the controller tick, the simulation step (with and without cameras) and collection.
+    /// Benchmark the controller tick, the simulation step (with and without cameras) and collection
+    /// of one task's cell.
     Bench {
+        /// Which cell to benchmark.
+        #[arg(long, value_enum, default_value = "cup-stacking")]
+        task: Task,
         /// Camera frame width [px].
         #[arg(long, default_value_t = 64)]
         camera_width: usize,
@@ -217,8 +222,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             let mut outcomes = Vec::new();
             for i in 0..episodes {
-                let progress = |ep: usize, t: f64, phase: bilat_sim::operator::Phase| {
-                    bar.set_message(format!("episode {} t={t:5.2}s {phase:?}", ep + 1));
+                let progress = |ep: usize, t: f64, phase: &str| {
+                    bar.set_message(format!("episode {} t={t:5.2}s {phase}", ep + 1));
                     bar.tick();
                 };
                 let o = run_episode(&cfg, intent, i, session.clone(), &progress)?;
@@ -227,7 +232,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "{}  seed {}  {}  {}  ({:.1} s sim in {:.1} s, {:.0}× real time)",
                     o.recording.path.display(),
                     o.seed,
-                    stages_text(&o.stages),
+                    stages_text(o.stage_names, &o.stages),
                     if o.success { "SUCCESS" } else { "FAILED" },
                     o.duration_s,
                     o.wall_s,
@@ -243,8 +248,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bar.finish_and_clear();
             let ok = outcomes.iter().filter(|o| o.success).count();
             println!(
-                "{ok}/{} episodes stacked the cup; files in {}",
+                "{ok}/{} episodes {}; files in {}",
                 outcomes.len(),
+                cfg.task.success_text(),
                 cfg.out.display()
             );
             Ok(())
@@ -283,9 +289,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench {
+            task,
             camera_width,
             camera_height,
-        } => bilat_edge::bench::run(camera_width, camera_height),
+        } => bilat_edge::bench::run(task, camera_width, camera_height),
     }
 }
 
@@ -332,7 +339,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), late ticks {}",
             o.path.display(),
             o.seed,
-            stages_text(&o.stages),
+            stages_text(&bilat_sim::stages::STAGE_NAMES, &o.stages),
             if o.success { "SUCCESS" } else { "FAILED" },
             o.chunks_accepted,
             o.chunks_rejected,
@@ -359,8 +366,8 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
     Ok(())
 }
 
-fn stages_text(stages: &[Option<f64>; 3]) -> String {
-    bilat_sim::stages::STAGE_NAMES
+fn stages_text(names: &[&str], stages: &[Option<f64>]) -> String {
+    names
         .iter()
         .zip(stages)
         .map(|(n, t)| match t {

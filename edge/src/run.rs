@@ -57,6 +57,14 @@ impl RunConfig {
 
     /// Checks the settings.
     pub fn validate(&self) -> Result<(), EdgeError> {
+        if self.cell.task != crate::collect::Task::CupStacking {
+            return Err(EdgeError::Config(format!(
+                "autonomous runs support --task cup-stacking only; {} is collection-only so far \
+                 (`bilat-edge collect --task {}`)",
+                self.cell.task.name(),
+                self.cell.task.name()
+            )));
+        }
         self.cell.validate_cell()?;
         if let Blend::Ensemble { m } = self.blend
             && !(m.is_finite() && m >= 0.0)

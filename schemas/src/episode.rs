@@ -100,6 +100,63 @@ pub fn read_grasp(path: &Path) -> Result<Option<(EpisodeMeta, GripSamples)>, Sch
     }))
 }
 
+/// Grasp-phase samples per gripper joint, with its name.
+pub type NamedGrips = Vec<(String, GripSamples)>;
+
+/// A recording's final [`EpisodeMeta`] and, for **every** gripper joint of its robot spec (in
+/// spec order, e.g. `left_joint7` and `right_joint7` on ALPHA-α), the follower's `(angle,
+/// torque)` samples inside the grasp window, with the joint names. `None` when the file has no
+/// finished `EpisodeMeta`.
+///
+/// # Errors
+/// The file cannot be read, a message does not decode, or the metadata's robot spec does not
+/// parse.
+pub fn read_grasp_grippers(path: &Path) -> Result<Option<(EpisodeMeta, NamedGrips)>, SchemaError> {
+    let meta_topic = Stream::EpisodeMeta.topic();
+    let follower_topic = Stream::FollowerJointState.topic();
+    let mut meta: Option<EpisodeMeta> = None;
+    let mut grippers: Vec<(String, usize)> = Vec::new();
+    let mut samples: Vec<Vec<(f64, f64, f64)>> = Vec::new();
+    read_messages::<SchemaError>(path, |m| {
+        if m.topic == meta_topic {
+            let me: EpisodeMeta = decode(m.data)?;
+            if grippers.is_empty() {
+                let spec: RobotSpec = serde_json::from_str(&me.robot_spec_json).map_err(|e| {
+                    SchemaError::decode(
+                        "bilat_msgs/msg/EpisodeMeta",
+                        format!("robot_spec_json is not a robot spec: {e}"),
+                    )
+                })?;
+                let names = spec.joint_names();
+                grippers = spec
+                    .gripper_indices()
+                    .into_iter()
+                    .map(|i| (names[i].clone(), i))
+                    .collect();
+                samples = vec![Vec::new(); grippers.len()];
+            }
+            meta = Some(me);
+        } else if m.topic == follower_topic {
+            let js: JointState = decode(m.data)?;
+            let t = js.header.stamp.as_secs_f64();
+            for (k, (_, i)) in grippers.iter().enumerate() {
+                if let (Some(a), Some(tq)) = (js.position.get(*i), js.effort.get(*i)) {
+                    samples[k].push((t, *a, *tq));
+                }
+            }
+        }
+        Ok(())
+    })?;
+    Ok(meta.filter(|m| m.finished).map(|m| {
+        let per = grippers
+            .iter()
+            .zip(&samples)
+            .map(|((name, _), s)| (name.clone(), in_grasp_window(&m, s)))
+            .collect();
+        (m, per)
+    }))
+}
+
 /// One message as stored: borrowed from the reader, valid during the callback.
 #[derive(Debug, Clone, Copy)]
 pub struct RawMessage<'a> {

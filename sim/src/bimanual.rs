@@ -47,7 +47,7 @@ impl Default for BimanualParams {
         Self {
             hand_bandwidth_rad_s: 12.0,
             hand_damping_ratio: 0.9,
-            soft_grip_nm: (0.062, 0.088),
+            soft_grip_nm: (0.05, 0.075),
             strong_grip_nm: (0.19, 0.25),
             twist_rad: (0.42, 0.52),
             tremor_rad: 0.001,
@@ -60,6 +60,16 @@ impl Default for BimanualParams {
 pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
 /// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
 pub const CLOSE_GAIN_NM_S: f64 = 0.05;
+/// Hand bandwidth per joint relative to `hand_bandwidth_rad_s`: the operator holds the hand's
+/// orientation (forearm roll, wrist pitch, hand roll) firmly, as people do when they twist
+/// something — with the arm's compliance there the squeeze itself tilted the hands and the
+/// block tipped in the fingers.
+pub const WRIST_BANDWIDTH_FACTOR: [f64; REVOLUTE_JOINTS] = [3.0, 3.0, 3.0, 3.0, 3.0, 3.0];
+/// Damping of the squeezing hand on the gripper [N·m·s/rad]: a hand squeezing a sponge does
+/// not bounce (without it the coupled pair rang at ~4 Hz on the sponge's stiffness).
+pub const SQUEEZE_DAMPING_NM_S: f64 = 0.03;
+/// Time over which the squeeze builds up to the intended grip after contact [s].
+pub const SQUEEZE_RAMP_S: f64 = 0.3;
 /// A felt opening of the gripper this far below where it settled means the grip gives [rad].
 pub const GIVE_RAD: f64 = 0.08;
 
@@ -122,6 +132,7 @@ pub struct BimanualOperator {
     tremor_hz: [[f64; ARM_JOINTS]; 2],
     stall_s: [f64; 2],
     contact_felt: [bool; 2],
+    contact_since_s: [f64; 2],
     settled_angle: [Option<f64>; 2],
     boost: [f64; 2],
 }
@@ -158,9 +169,11 @@ impl BimanualOperator {
         let grip_nm = [0, 1].map(|_| (base_grip * rng.random_range(0.96..1.04)).clamp(lo, hi));
         let w = params.hand_bandwidth_rad_s;
         let kf = force_gain.max(1e-3);
-        let stiffness = std::array::from_fn(|j| w * w * 2.0 * inertia[j] / kf);
-        let damping =
-            std::array::from_fn(|j| 2.0 * params.hand_damping_ratio * w * 2.0 * inertia[j] / kf);
+        let wj = |j: usize| w * WRIST_BANDWIDTH_FACTOR[j];
+        let stiffness = std::array::from_fn(|j| wj(j) * wj(j) * 2.0 * inertia[j] / kf);
+        let damping = std::array::from_fn(|j| {
+            2.0 * params.hand_damping_ratio * wj(j) * 2.0 * inertia[j] / kf
+        });
         let gw = 2.0 * w;
         let gripper_k = gw * gw * 2.0 * inertia[6] / kf;
         let gripper_d = 2.0 * gw * 2.0 * inertia[6] / kf;
@@ -179,33 +192,28 @@ impl BimanualOperator {
         let plan: Vec<(SpongePhase, [Vector3<f64>; 2], f64, f64)> = vec![
             (
                 SpongePhase::Reach,
-                [0, 1].map(|_| -0.08 * forward + 0.07 * up + jitter(0.01)),
+                [0, 1].map(|_| -0.12 * forward + 0.08 * up + jitter(0.01)),
                 0.0,
                 1.3,
             ),
             (
                 SpongePhase::PreGrasp,
-                [0, 1].map(|_| -0.075 * forward + jitter(0.004)),
+                [0, 1].map(|_| -0.10 * forward + jitter(0.004)),
                 0.0,
                 0.9,
             ),
-            (SpongePhase::Approach, [0.002 * forward; 2], 0.0, 0.9),
-            (SpongePhase::Close, [0.002 * forward; 2], 0.0, 0.6),
-            (
-                SpongePhase::Lift,
-                [0.002 * forward + 0.10 * up; 2],
-                0.0,
-                1.0,
-            ),
+            (SpongePhase::Approach, [0.0 * forward; 2], 0.0, 0.9),
+            (SpongePhase::Close, [0.0 * forward; 2], 0.0, 0.6),
+            (SpongePhase::Lift, [0.0 * forward + 0.10 * up; 2], 0.0, 1.0),
             (
                 SpongePhase::Twist,
-                [0.002 * forward + 0.10 * up; 2],
+                [0.0 * forward + 0.10 * up; 2],
                 twist,
                 1.0,
             ),
             (
                 SpongePhase::Hold,
-                [0.002 * forward + 0.10 * up; 2],
+                [0.0 * forward + 0.10 * up; 2],
                 twist,
                 1.5,
             ),
@@ -250,6 +258,7 @@ impl BimanualOperator {
             tremor_hz,
             stall_s: [0.0; 2],
             contact_felt: [false; 2],
+            contact_since_s: [0.0; 2],
             settled_angle: [None; 2],
             boost: [1.0; 2],
         })
@@ -290,8 +299,9 @@ impl BimanualOperator {
                 * (std::f64::consts::TAU * self.tremor_hz[arm][6] * t_s
                     + self.tremor_phase[arm][6])
                     .sin();
-        if angle > alpha::GRIPPER_OPEN_RAD + 1.0 && velocity < 0.2 {
+        if !self.contact_felt[arm] && angle > alpha::GRIPPER_OPEN_RAD + 1.0 && velocity < 0.2 {
             self.contact_felt[arm] = true;
+            self.contact_since_s[arm] = t_s;
         }
         if phase >= SpongePhase::Lift && self.settled_angle[arm].is_none() {
             self.settled_angle[arm] = Some(angle);
@@ -302,12 +312,16 @@ impl BimanualOperator {
         {
             self.boost[arm] = (self.boost[arm] + 0.5e-3).min(self.grip_max_nm / self.grip_nm[arm]);
         }
-        let push = if self.contact_felt[arm] {
-            f64::INFINITY
+        if self.contact_felt[arm] {
+            // Build the squeeze up over SQUEEZE_RAMP_S, damped by the hand.
+            let ramp = ((t_s - self.contact_since_s[arm]) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
+            let from = CLOSE_GAIN_NM_S * CLOSE_SPEED_RAD_S * 0.0;
+            let target = self.grip_nm[arm] * self.boost[arm] * tremor;
+            from + ramp * (target - from) - SQUEEZE_DAMPING_NM_S * velocity
         } else {
-            CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity)
-        };
-        push.min(self.grip_nm[arm] * self.boost[arm] * tremor)
+            (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity))
+                .min(self.grip_nm[arm] * self.boost[arm] * tremor)
+        }
     }
 }
 

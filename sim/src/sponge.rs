@@ -47,9 +47,9 @@ pub const SPONGE_REST_Z_M: f64 = SPONGE_HEIGHT_M / 2.0;
 /// and ~0.20 N·m (strong) differ by ~0.2 rad.
 pub const SPONGE_PAD_STIFFNESS_N_M: f64 = 3000.0;
 /// Damping of each pad [N·s/m].
-pub const SPONGE_PAD_DAMPING_N_S_M: f64 = 8.0;
+pub const SPONGE_PAD_DAMPING_N_S_M: f64 = 50.0;
 /// Twist stiffness between the two halves about the sponge axis [N·m/rad].
-pub const SPONGE_TWIST_STIFFNESS_NM_RAD: f64 = 0.025;
+pub const SPONGE_TWIST_STIFFNESS_NM_RAD: f64 = 0.015;
 /// Twist damping [N·m·s/rad].
 pub const SPONGE_TWIST_DAMPING_NM_S: f64 = 0.001;
 /// Bending stiffness between the halves [N·m/rad].
@@ -65,9 +65,9 @@ pub const SPONGE_PAD_MASS_KG: f64 = 0.004;
 /// Mass of one core [kg].
 pub const SPONGE_CORE_MASS_KG: f64 = 0.003;
 /// Where the operator grips each half: this far in from the sponge's end [m].
-pub const GRIP_INSET_M: f64 = 0.035;
+pub const GRIP_INSET_M: f64 = 0.04;
 /// Friction coefficient of finger pads and sponge.
-pub const SPONGE_FRICTION: f32 = 1.0;
+pub const SPONGE_FRICTION: f32 = 1.5;
 
 /// Where the sponge lies in one episode (from the seed).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -733,15 +733,15 @@ fn build_arm(
             ColliderBuilder::cuboid(0.02, 0.02, 0.02).translation(v3(0.02, 0.0, 0.0)),
             grey,
         );
-        // Palm: its front face 40 mm behind the grip centre, clear of the sponge's end.
+        // Palm: its front face 60 mm behind the grip centre, 20 mm clear of the sponge's end.
         add(
             world,
             bodies[hand],
-            ColliderBuilder::cuboid(0.025, 0.062, 0.012).translation(v3(0.025, 0.0, 0.0)),
+            ColliderBuilder::cuboid(0.015, 0.062, 0.012).translation(v3(0.015, 0.0, 0.0)),
             grey,
         );
         // Finger pads 40 mm tall: they cover most of the sponge's round section.
-        let pad = ColliderBuilder::cuboid(0.02, pad_half as f32, 0.02).friction(SPONGE_FRICTION);
+        let pad = ColliderBuilder::cuboid(0.03, pad_half as f32, 0.02).friction(SPONGE_FRICTION);
         let l = add(world, bodies[hand + 1], pad.clone(), [30, 30, 30]);
         let r = add(world, bodies[hand + 2], pad, [30, 30, 30]);
         fingers = Some([l, r]);
@@ -794,8 +794,8 @@ mod tests {
         };
         let plan = [goals(0), goals(1)];
         let times = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
-        let kp = [200.0, 200.0, 150.0, 40.0, 40.0, 40.0];
-        let kd = [8.0, 8.0, 6.0, 1.0, 1.0, 1.0];
+        let kp = [200.0, 200.0, 150.0, 80.0, 80.0, 80.0];
+        let kd = [8.0, 8.0, 6.0, 2.0, 2.0, 2.0];
         let (mut q, mut v, mut g) = ([0.0; 14], [0.0; 14], [0.0; 14]);
         let mut tau = [0.0; 14];
         let (mut angle_sum, mut comp_sum, mut n) = (0.0, 0.0, 0.0);
@@ -855,7 +855,7 @@ mod tests {
     /// both hold it through the twist (its ends turn with the hands).
     #[test]
     fn strong_grip_compresses_more_and_both_hold_the_twist() {
-        let soft = grasp_lift_twist(1, 0.065, 0.45);
+        let soft = grasp_lift_twist(1, 0.075, 0.45);
         let strong = grasp_lift_twist(1, 0.2, 0.45);
         eprintln!("soft {soft:?}\nstrong {strong:?}");
         assert!(
@@ -878,9 +878,9 @@ mod tests {
     /// A grip far below "soft" cannot carry the twist: the ends turn less than the hands.
     #[test]
     fn too_weak_grip_slips_under_twist() {
-        let weak = grasp_lift_twist(1, 0.003, 0.45);
+        let weak = grasp_lift_twist(1, 0.001, 0.6);
         eprintln!("weak {weak:?}");
-        assert!(weak.hand_twist_rad.abs() > 0.85, "{weak:?}");
+        assert!(weak.hand_twist_rad.abs() > 1.15, "{weak:?}");
         assert!(
             weak.sponge_twist_rad.abs() < 0.7 * weak.hand_twist_rad.abs(),
             "{weak:?}"

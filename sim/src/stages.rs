@@ -119,11 +119,18 @@ pub const TWIST_ANGLE_RAD: f64 = 0.6;
 pub const TWIST_HOLD_S: f64 = 0.3;
 /// Height of the sponge's axis above its resting height that counts as lifted [m].
 pub const LIFT_HEIGHT_M: f64 = 0.03;
+/// The sponge grasp window starts this long after both grips close [s] (the operator builds
+/// the squeeze up over 0.3 s).
+pub const SPONGE_GRASP_SETTLE_S: f64 = 0.5;
+/// A grip counts as lost after this long without both fingers of an arm pressing [s] (contact
+/// impulses of a light sponge flicker for single steps).
+pub const GRIP_LOST_AFTER_S: f64 = 0.1;
 
 /// Stage tracker of sponge twisting, updated every step: grab (both grippers holding), lift
 /// (sponge off the table while held), twist (relative rotation of its halves ≥
 /// [`TWIST_ANGLE_RAD`] while held and lifted, for [`TWIST_HOLD_S`]); the grasp window runs from
-/// [`GRASP_SETTLE_S`] after both grips close to the first loss of either.
+/// [`SPONGE_GRASP_SETTLE_S`] after both grips close to the first loss of either (held is
+/// debounced by [`GRIP_LOST_AFTER_S`]).
 #[derive(Debug, Clone, Default)]
 pub struct SpongeStages {
     /// Sim time each stage was reached [s].
@@ -136,6 +143,7 @@ pub struct SpongeStages {
     pub max_twist_rad: f64,
     grip_since_s: Option<f64>,
     twist_since_s: Option<f64>,
+    last_held_s: Option<f64>,
 }
 
 impl SpongeStages {
@@ -153,10 +161,16 @@ impl crate::cell::StageTracker<SpongeTwistingCell> for SpongeStages {
     fn update(&mut self, cell: &SpongeTwistingCell) {
         let t = cell.time_s();
         let grips = Self::grips(cell);
-        let held = grips[0] && grips[1];
+        let pressing = grips[0] && grips[1];
+        if pressing {
+            self.last_held_s = Some(t);
+        }
+        let held = self
+            .last_held_s
+            .is_some_and(|last| t - last < GRIP_LOST_AFTER_S);
         if held {
             let since = *self.grip_since_s.get_or_insert(t);
-            if self.grasp_start_s.is_none() && t - since >= GRASP_SETTLE_S {
+            if self.grasp_start_s.is_none() && t - since >= SPONGE_GRASP_SETTLE_S {
                 self.grasp_start_s = Some(t);
             }
         } else {
