@@ -7,7 +7,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use bilat_edge::collect::gravity;
 use bilat_edge::controller::{BilateralConfig, BilateralController};
+use bilat_sim::cell::Cell as _;
 use bilat_sim::omx;
+use bilat_sim::sponge::SpongeTwistingCell;
 
 struct Counting;
 
@@ -51,4 +53,32 @@ fn controller_tick_and_gravity_model_do_not_allocate() {
     let after = ALLOCATIONS.load(Ordering::Relaxed);
     assert!(sum.is_finite());
     assert_eq!(after - before, 0, "allocations during 20 000 ticks");
+
+    // The bimanual robot: one controller over its 14 joints per role (28 in all) and the
+    // ALPHA-α gravity model of both arms (same test: the allocation counter is global).
+    let cell = SpongeTwistingCell::new(1);
+    let mut c = BilateralController::new(
+        &BilateralConfig::default(),
+        &cell.nominal_inertia_kg_m2(),
+        cell.viscous_friction_nm_s(),
+    )
+    .expect("default config is valid");
+    let mut ql = [0.1; 14];
+    let qf = [0.12; 14];
+    let (mut gl, mut gf) = ([0.0; 14], [0.0; 14]);
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    for i in 0..20_000 {
+        ql[1] = (f64::from(i) * 1e-3).sin();
+        cell.gravity_model_nm(&ql, &mut gl);
+        cell.gravity_model_nm(&qf, &mut gf);
+        let out = c.tick(&ql, &qf, &gl, &gf);
+        sum += out.follower[13];
+    }
+    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    assert!(sum.is_finite());
+    assert_eq!(
+        after - before,
+        0,
+        "allocations during 20 000 bimanual ticks"
+    );
 }

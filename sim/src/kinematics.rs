@@ -94,13 +94,31 @@ pub fn chain_forward(links: &[ChainLink], q: &[f64]) -> (ChainVectors, ChainVect
     (origins, axes, coms)
 }
 
+/// Most links [`chain_gravity_torque`] handles (it works on the stack).
+pub const MAX_CHAIN_LINKS: usize = 8;
+
 /// Gravity torque of a chain [N·m]: what each motor must supply to hold the chain still
-/// (gravity along −z), written into `out` (one entry per link).
+/// (gravity along −z), written into `out` (one entry per link, at most [`MAX_CHAIN_LINKS`]).
+/// Allocation-free: it runs in the control loop every tick.
 pub fn chain_gravity_torque(links: &[ChainLink], q: &[f64], gravity_m_s2: f64, out: &mut [f64]) {
-    let (origins, axes, coms) = chain_forward(links, q);
-    for j in 0..links.len().min(out.len()) {
+    let n = links.len().min(q.len()).min(MAX_CHAIN_LINKS);
+    let mut origins = [Vector3::zeros(); MAX_CHAIN_LINKS];
+    let mut axes = [Vector3::zeros(); MAX_CHAIN_LINKS];
+    let mut coms = [Vector3::zeros(); MAX_CHAIN_LINKS];
+    let mut rot = Rotation3::identity();
+    let mut origin = Vector3::zeros();
+    for k in 0..n {
+        let l = &links[k];
+        origin += rot * Vector3::from(l.offset_m);
+        let axis = Unit::new_normalize(Vector3::from(l.axis));
+        axes[k] = rot * axis.into_inner();
+        rot *= Rotation3::from_axis_angle(&axis, q[k]);
+        origins[k] = origin;
+        coms[k] = origin + rot * Vector3::from(l.com_m);
+    }
+    for j in 0..n.min(out.len()) {
         let mut t = 0.0;
-        for k in j..links.len() {
+        for k in j..n {
             let weight = Vector3::new(0.0, 0.0, -links[k].mass_kg * gravity_m_s2);
             t -= (coms[k] - origins[j]).cross(&weight).dot(&axes[j]);
         }
@@ -127,6 +145,34 @@ mod tests {
         // Pointing straight down (pitch +π/2): no torque.
         chain_gravity_torque(&links, &[std::f64::consts::FRAC_PI_2], 9.81, &mut out);
         assert!(out[0].abs() < 1e-12);
+    }
+
+    #[test]
+    fn stack_gravity_matches_the_forward_chain() {
+        let links: Vec<ChainLink> = (0..6)
+            .map(|k| ChainLink {
+                axis: if k % 3 == 0 {
+                    [1.0, 0.0, 0.0]
+                } else {
+                    [0.0, 1.0, 0.0]
+                },
+                offset_m: [0.05, 0.01 * k as f64, 0.1],
+                mass_kg: 0.2 + 0.05 * k as f64,
+                com_m: [0.03, 0.01, 0.02],
+            })
+            .collect();
+        let q = [0.3, -0.2, 0.5, 0.1, -0.4, 0.7];
+        let mut out = [0.0; 6];
+        chain_gravity_torque(&links, &q, 9.81, &mut out);
+        let (origins, axes, coms) = chain_forward(&links, &q);
+        for j in 0..6 {
+            let mut t = 0.0;
+            for k in j..6 {
+                let w = Vector3::new(0.0, 0.0, -links[k].mass_kg * 9.81);
+                t -= (coms[k] - origins[j]).cross(&w).dot(&axes[j]);
+            }
+            assert!((out[j] - t).abs() < 1e-12, "{j}: {} vs {t}", out[j]);
+        }
     }
 
     #[test]

@@ -119,8 +119,11 @@ pub fn to_base_frame(arm: usize, p: &Vector3<f64>) -> Vector3<f64> {
 /// One simulated ALPHA-α arm.
 #[derive(Debug, Clone)]
 struct AlphaArm {
-    /// Base (fixed), links 1–6, then 1 or 2 finger links.
-    bodies: Vec<RigidBodyHandle>,
+    /// Base (fixed), links 1–6, then 1 or 2 finger links (the first `len` entries; fixed
+    /// size so that stepping never allocates).
+    bodies: [RigidBodyHandle; 9],
+    /// Bodies in use.
+    len: usize,
     /// Finger colliders (follower only).
     fingers: Option<[ColliderHandle; 2]>,
     /// Last torques applied [N·m].
@@ -129,7 +132,11 @@ struct AlphaArm {
 
 impl AlphaArm {
     fn finger_bodies(&self) -> &[RigidBodyHandle] {
-        &self.bodies[1 + REVOLUTE_JOINTS..]
+        &self.bodies[1 + REVOLUTE_JOINTS..self.len]
+    }
+
+    fn all_bodies(&self) -> &[RigidBodyHandle] {
+        &self.bodies[..self.len]
     }
 }
 
@@ -146,6 +153,8 @@ pub struct SpongeTwistingCell {
     layout: SpongeLayout,
     drawables: Vec<Drawable>,
     spec: RobotSpec,
+    /// Actuator limits of every joint in spec order [N·m].
+    torque_limits_nm: [f64; 2 * ARM_JOINTS],
     steps: u64,
 }
 
@@ -284,6 +293,12 @@ impl SpongeTwistingCell {
             layout,
             drawables,
             spec: RobotSpec::alpha_alpha(),
+            torque_limits_nm: std::array::from_fn(|i| {
+                RobotSpec::alpha_alpha()
+                    .joints()
+                    .nth(i)
+                    .map_or(0.0, |j| j.max_torque_nm)
+            }),
             steps: 0,
         };
         cell.finish_multibodies();
@@ -296,7 +311,7 @@ impl SpongeTwistingCell {
         for arm in self.leaders.iter().chain(&self.followers) {
             let fingers = arm.finger_bodies().len();
             let per_link = 2.0 / fingers as f64;
-            let armature: Vec<f64> = (0..arm.bodies.len())
+            let armature: Vec<f64> = (0..arm.len)
                 .map(|k| match k {
                     0 => 0.0,
                     1..=REVOLUTE_JOINTS => alpha::ARMATURE_KG_M2[k - 1],
@@ -305,7 +320,7 @@ impl SpongeTwistingCell {
                 .collect();
             let f = arm.finger_bodies();
             let pair = (f.len() == 2).then(|| (f[0], f[1]));
-            physics::finish_arm_multibody(&mut self.world, &arm.bodies, &armature, pair);
+            physics::finish_arm_multibody(&mut self.world, arm.all_bodies(), &armature, pair);
         }
     }
 
@@ -344,7 +359,7 @@ impl SpongeTwistingCell {
         let (mut q, mut v) = ([0.0; ARM_JOINTS], [0.0; ARM_JOINTS]);
         self.read_arm(role, arm, &mut q, &mut v);
         let a = self.arms(role)[arm].clone();
-        physics::reset_forces(&mut self.world, &a.bodies);
+        physics::reset_forces(&mut self.world, a.all_bodies());
         let tau: [f64; ARM_JOINTS] =
             std::array::from_fn(|j| a.torque_nm[j] - alpha::VISCOUS_FRICTION_NM_S * v[j]);
         for (j, ax) in alpha::JOINT_AXES.iter().enumerate() {
@@ -491,7 +506,7 @@ impl Cell for SpongeTwistingCell {
         }
     }
     fn set_joint_torques(&mut self, role: Role, torque_nm: &[f64]) {
-        let limits: Vec<f64> = self.spec.joints().map(|j| j.max_torque_nm).collect();
+        let limits = self.torque_limits_nm;
         let arms = match role {
             Role::Leader => &mut self.leaders,
             Role::Follower => &mut self.followers,
@@ -746,8 +761,12 @@ fn build_arm(
         let r = add(world, bodies[hand + 2], pad, [30, 30, 30]);
         fingers = Some([l, r]);
     }
+    let len = bodies.len();
+    let mut fixed = [RigidBodyHandle::invalid(); 9];
+    fixed[..len].copy_from_slice(&bodies);
     AlphaArm {
-        bodies,
+        bodies: fixed,
+        len,
         fingers,
         torque_nm: [0.0; ARM_JOINTS],
     }
