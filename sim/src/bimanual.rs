@@ -315,9 +315,8 @@ impl BimanualOperator {
         if self.contact_felt[arm] {
             // Build the squeeze up over SQUEEZE_RAMP_S, damped by the hand.
             let ramp = ((t_s - self.contact_since_s[arm]) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
-            let from = CLOSE_GAIN_NM_S * CLOSE_SPEED_RAD_S * 0.0;
             let target = self.grip_nm[arm] * self.boost[arm] * tremor;
-            from + ramp * (target - from) - SQUEEZE_DAMPING_NM_S * velocity
+            ramp * target - SQUEEZE_DAMPING_NM_S * velocity
         } else {
             (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity))
                 .min(self.grip_nm[arm] * self.boost[arm] * tremor)
