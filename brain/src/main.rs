@@ -246,28 +246,17 @@ fn pin_thread_count() {
     }
 }
 
-/// glibc's malloc returns freed memory at the top of a heap to the kernel once more than
-/// 128 KiB of it is free, so a training step, which frees and re-allocates the same tens of
-/// MiB of tensors every pass, pays page faults and page zeroing for much of it each time.
-/// Keep up to 1 GiB of freed memory in the process instead, and grow heaps 64 MiB at a time.
-/// Measured (`cpu` config, batch 8): 242 → 222 ms per training step with 1 worker, 139 → 124
-/// ms with 2. (Also fixing the `mmap` threshold at 32 MiB made it slower again: 140 ms.)
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-#[allow(unsafe_code)] // the one call into libc's allocator settings
-fn tune_allocator() {
-    // SAFETY: `mallopt` only changes allocator parameters; called first thing in `main`.
-    unsafe {
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
-    }
-}
-
-#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn tune_allocator() {}
+/// mimalloc instead of glibc's malloc: a training step frees and re-allocates the same tens
+/// (paper config: thousands) of MiB of tensors every pass; glibc returns large blocks to the
+/// kernel on free (every block above 32 MiB is its own `mmap`), so each pass paid page faults
+/// and page zeroing for all of them (27 % of a paper-config step in `perf`). Measured (batch
+/// 8, 2 workers): paper config 31.7 s per step with glibc tuned to keep freed memory, 22.9 s
+/// with mimalloc; `cpu` config about the same (≈ 110 ms).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> ExitCode {
     pin_thread_count();
-    tune_allocator();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),

@@ -251,7 +251,7 @@ pub struct EpisodeGrasp {
     pub samples: Vec<(f64, f64)>,
 }
 
-pub use bilat_schemas::episode::{gripper_index, in_grasp_window};
+pub use bilat_schemas::episode::in_grasp_window;
 
 /// Reads one recording's grasp samples. A file with no finished `EpisodeMeta` is an error.
 pub fn read_episode_grasp(path: &Path) -> Result<EpisodeGrasp, DashError> {

@@ -46,12 +46,6 @@ pub fn mcap_files(path: &Path) -> std::io::Result<Vec<PathBuf>> {
     Ok(files)
 }
 
-/// Index of the first gripper joint in the robot spec an episode records, if it names one.
-pub fn gripper_index(meta: &EpisodeMeta) -> Option<usize> {
-    let spec: RobotSpec = serde_json::from_str(&meta.robot_spec_json).ok()?;
-    spec.gripper_indices().first().copied()
-}
-
 /// The samples `(t, angle, torque)` inside `meta`'s grasp window, as `(angle, torque)`; none
 /// when the episode had no grasp.
 pub fn in_grasp_window(meta: &EpisodeMeta, samples: &[(f64, f64, f64)]) -> Vec<(f64, f64)> {
@@ -68,35 +62,18 @@ pub fn in_grasp_window(meta: &EpisodeMeta, samples: &[(f64, f64, f64)]) -> Vec<(
 /// `(angle [rad], torque [N·m])` samples of a gripper joint.
 pub type GripSamples = Vec<(f64, f64)>;
 
-/// A recording's final [`EpisodeMeta`] and its follower's first gripper joint `(angle,
-/// torque)` inside the grasp window (the grasp-phase samples of the force histograms and the
-/// evaluation). `None` when the file has no finished `EpisodeMeta` (the writer died).
+/// A recording's final [`EpisodeMeta`] and its follower's gripper `(angle, torque)` samples
+/// inside the grasp window, every gripper of the robot pooled (one on OpenManipulator-X, both
+/// on ALPHA-α, in spec order): the grasp-phase samples of the force histograms and the
+/// evaluation. `None` when the file has no finished `EpisodeMeta` (the writer died).
+/// [`read_grasp_grippers`] keeps them apart.
 ///
 /// # Errors
-/// The file cannot be read or a message does not decode.
+/// As [`read_grasp_grippers`].
 pub fn read_grasp(path: &Path) -> Result<Option<(EpisodeMeta, GripSamples)>, SchemaError> {
-    let meta_topic = Stream::EpisodeMeta.topic();
-    let follower_topic = Stream::FollowerJointState.topic();
-    let mut meta: Option<EpisodeMeta> = None;
-    let mut gripper: Option<usize> = None;
-    let mut samples: Vec<(f64, f64, f64)> = Vec::new();
-    read_messages::<SchemaError>(path, |m| {
-        if m.topic == meta_topic {
-            let me: EpisodeMeta = decode(m.data)?;
-            gripper = gripper_index(&me);
-            meta = Some(me);
-        } else if m.topic == follower_topic {
-            let js: JointState = decode(m.data)?;
-            let i = gripper.unwrap_or(js.position.len().saturating_sub(1));
-            if let (Some(a), Some(t)) = (js.position.get(i), js.effort.get(i)) {
-                samples.push((js.header.stamp.as_secs_f64(), *a, *t));
-            }
-        }
-        Ok(())
-    })?;
-    Ok(meta.filter(|m| m.finished).map(|m| {
-        let grasp = in_grasp_window(&m, &samples);
-        (m, grasp)
+    Ok(read_grasp_grippers(path)?.map(|(meta, per)| {
+        let pooled = per.into_iter().flat_map(|(_, s)| s).collect();
+        (meta, pooled)
     }))
 }
 

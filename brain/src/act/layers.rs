@@ -110,29 +110,10 @@ impl GroupNorm {
         })
     }
 
-    /// Group norm on channels-first maps `(C, N, H, W) -> (C, N, H, W)`: statistics on a
-    /// `(G, N, C/G·H·W)` copy (reductions over the last dimension), the per-channel affine in
-    /// the channels-first layout, so that every reduction of the backward pass runs over
-    /// trailing dimensions — candle's fast path (its general strided sum costs a division
-    /// per element and reduced dimension).
+    /// Group norm on channels-first maps `(C, N, H, W) -> (C, N, H, W)`, one custom op
+    /// ([`super::ops::group_norm`]) forward and backward.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let (c, n, h, w) = x.dims4()?;
-        let g = self.groups;
-        let t = x
-            .reshape((g, c / g, n, h * w))?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((g, n, (c / g) * h * w))?;
-        let mean = t.mean_keepdim(D::Minus1)?;
-        let t = t.broadcast_sub(&mean)?;
-        let var = t.sqr()?.mean_keepdim(D::Minus1)?;
-        let t = t.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
-        t.reshape((g, n, c / g, h * w))?
-            .transpose(1, 2)?
-            .contiguous()?
-            .reshape((c, n, h, w))?
-            .broadcast_mul(&self.weight.reshape((c, 1, 1, 1))?)?
-            .broadcast_add(&self.bias.reshape((c, 1, 1, 1))?)
+        super::ops::group_norm(x, &self.weight, &self.bias, self.groups, f64::from(LN_EPS))
     }
 }
 

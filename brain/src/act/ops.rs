@@ -12,11 +12,15 @@
 //!   dimensions takes its general strided sum, which profiling showed as the largest single
 //!   cost of a training step.
 //!
+//! - [`group_norm`]: statistics, normalisation and the per-channel affine in one pass over
+//!   the channels-first map, its backward the closed-form group-norm gradient; composed, it
+//!   was two transposed copies each way and a dozen full-size temporaries.
+//!
 //! All are f32 on the CPU (the policy's only dtype and device); they refuse anything else with
 //! an error. Each is checked against the primitive composition it replaces, values and
 //! gradients, in the tests below.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
     let CpuStorage::F32(data) = s else {
@@ -287,6 +291,180 @@ pub fn mul_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     row_op(x, v, RowOp::Mul)
 }
 
+/// Group norm over channels-first maps `(C, N, H, W)` with a per-channel affine: statistics
+/// per (group, sample) over the group's channels and the map.
+#[derive(Debug, Clone, Copy)]
+struct GroupNormOp {
+    groups: usize,
+    eps: f64,
+    c: usize,
+    n: usize,
+    hw: usize,
+}
+
+impl GroupNormOp {
+    /// Offsets of the `hw`-long rows of group `g`, sample `s`.
+    fn rows(&self, g: usize, s: usize) -> impl Iterator<Item = (usize, usize)> + use<> {
+        let (cg, n, hw) = (self.c / self.groups, self.n, self.hw);
+        (g * cg..(g + 1) * cg).map(move |c| (c, (c * n + s) * hw))
+    }
+
+    /// `(mean, 1/std)` of group `g`, sample `s`.
+    fn stats(&self, x: &[f32], g: usize, s: usize) -> (f32, f32) {
+        let (mut sum, mut sq) = (0f64, 0f64);
+        for (_, o) in self.rows(g, s) {
+            for &v in &x[o..o + self.hw] {
+                sum += f64::from(v);
+                sq += f64::from(v) * f64::from(v);
+            }
+        }
+        let m = ((self.c / self.groups) * self.hw).max(1) as f64;
+        let mean = sum / m;
+        let var = (sq / m - mean * mean).max(0.0);
+        (mean as f32, (1.0 / (var + self.eps).sqrt()) as f32)
+    }
+}
+
+impl CustomOp3 for GroupNormOp {
+    fn name(&self) -> &'static str {
+        "group-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "group-norm")?;
+        let w = contiguous_f32(s2, l2, "group-norm")?;
+        let b = contiguous_f32(s3, l3, "group-norm")?;
+        let mut out = vec![0f32; x.len()];
+        for g in 0..self.groups {
+            for smp in 0..self.n {
+                let (mean, rstd) = self.stats(x, g, smp);
+                for (c, o) in self.rows(g, smp) {
+                    let a = rstd * w[c];
+                    let shift = b[c] - mean * a;
+                    for (y, &v) in out[o..o + self.hw].iter_mut().zip(&x[o..o + self.hw]) {
+                        *y = v * a + shift;
+                    }
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let packed = x.apply_op3_no_bwd(w, &grad.contiguous()?, &GroupNormGrad(*self))?;
+        let len = x.elem_count();
+        Ok((
+            Some(packed.narrow(0, 0, len)?.reshape(x.shape())?),
+            Some(packed.narrow(0, len, self.c)?.reshape(w.shape())?),
+            Some(packed.narrow(0, len + self.c, self.c)?.reshape(w.shape())?),
+        ))
+    }
+}
+
+/// The gradients of [`GroupNormOp`] from `(x, weight, grad)`, packed as one vector
+/// `[dx (C·N·H·W), dweight (C), dbias (C)]`.
+struct GroupNormGrad(GroupNormOp);
+
+impl CustomOp3 for GroupNormGrad {
+    fn name(&self) -> &'static str {
+        "group-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = &self.0;
+        let x = contiguous_f32(s1, l1, "group-norm-grad")?;
+        let w = contiguous_f32(s2, l2, "group-norm-grad")?;
+        let dy = contiguous_f32(s3, l3, "group-norm-grad")?;
+        let len = x.len();
+        let mut out = vec![0f32; len + 2 * op.c];
+        let (dx, rest) = out.split_at_mut(len);
+        let (dw, db) = rest.split_at_mut(op.c);
+        let m = ((op.c / op.groups) * op.hw).max(1) as f32;
+        for g in 0..op.groups {
+            for smp in 0..op.n {
+                let (mean, rstd) = op.stats(x, g, smp);
+                // Σ dx̂ and Σ dx̂·x̂ over the group, dx̂ = dy·weight.
+                let (mut s1, mut s2) = (0f32, 0f32);
+                for (c, o) in op.rows(g, smp) {
+                    let (mut sw, mut sb) = (0f32, 0f32);
+                    for (&v, &d) in x[o..o + op.hw].iter().zip(&dy[o..o + op.hw]) {
+                        let xh = (v - mean) * rstd;
+                        sw += d * xh;
+                        sb += d;
+                    }
+                    dw[c] += sw;
+                    db[c] += sb;
+                    s1 += sb * w[c];
+                    s2 += sw * w[c];
+                }
+                let (k1, k2) = (s1 / m, s2 / m);
+                for (c, o) in op.rows(g, smp) {
+                    let rows = dx[o..o + op.hw]
+                        .iter_mut()
+                        .zip(&x[o..o + op.hw])
+                        .zip(&dy[o..o + op.hw]);
+                    for ((d, &v), &gy) in rows {
+                        let xh = (v - mean) * rstd;
+                        *d = rstd * (gy * w[c] - k1 - xh * k2);
+                    }
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(len + 2 * op.c)))
+    }
+}
+
+/// Group norm with `groups` groups over `x` `(C, N, H, W)` (channels first), then
+/// `· weight[c] + bias[c]`; `weight`, `bias` `(C)`.
+pub fn group_norm(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    groups: usize,
+    eps: f64,
+) -> candle_core::Result<Tensor> {
+    let (c, n, h, w) = x.dims4()?;
+    if groups == 0 || !c.is_multiple_of(groups) || weight.dims() != [c] || bias.dims() != [c] {
+        return Err(candle_core::Error::Msg(format!(
+            "group norm: {c} channels in {groups} groups with weight {:?} and bias {:?}",
+            weight.dims(),
+            bias.dims()
+        )));
+    }
+    let op = GroupNormOp {
+        groups,
+        eps,
+        c,
+        n,
+        hw: h * w,
+    };
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::{Device, Tensor, Var};
@@ -346,6 +524,51 @@ mod tests {
                 g_theirs.get(x.as_tensor()).expect("gradient"),
             );
             assert!(max_diff(a, b) < 1e-5, "gradients k {k} s {s} p {p}");
+        }
+        Ok(())
+    }
+
+    /// Group norm against the composition of primitives it replaces (statistics on a
+    /// `(G, N, ·)` copy, the affine per channel), values and the gradients of input, weight
+    /// and bias.
+    #[test]
+    fn group_norm_matches_primitives_values_and_gradients() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let (c, n, h, w, g) = (8, 3, 5, 4, 4);
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (c, n, h, w), &dev)? + 0.5)?)?;
+        let wt = Var::from_tensor(&Tensor::randn(1f32, 0.3, c, &dev)?)?;
+        let bs = Var::from_tensor(&Tensor::randn(0f32, 0.3, c, &dev)?)?;
+        let ours = group_norm(x.as_tensor(), wt.as_tensor(), bs.as_tensor(), g, 1e-5)?;
+        let t = x
+            .as_tensor()
+            .reshape((g, c / g, n, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((g, n, (c / g) * h * w))?;
+        let t = t.broadcast_sub(&t.mean_keepdim(2)?)?;
+        let t = t.broadcast_div(&(t.sqr()?.mean_keepdim(2)? + 1e-5)?.sqrt()?)?;
+        let theirs = t
+            .reshape((g, n, c / g, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((c, n, h, w))?
+            .broadcast_mul(&wt.as_tensor().reshape((c, 1, 1, 1))?)?
+            .broadcast_add(&bs.as_tensor().reshape((c, 1, 1, 1))?)?;
+        assert!(max_diff(&ours, &theirs) < 1e-5, "values");
+        let up = Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?;
+        let ga = (&ours * &up)?.sum_all()?.backward()?;
+        let gb = (&theirs * &up)?.sum_all()?.backward()?;
+        for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bs)] {
+            let (a, b) = (
+                ga.get(v.as_tensor()).expect(name),
+                gb.get(v.as_tensor()).expect(name),
+            );
+            assert_eq!(a.dims(), b.dims(), "{name}");
+            assert!(
+                max_diff(a, b) < 1e-4,
+                "{name} gradient differs by {}",
+                max_diff(a, b)
+            );
         }
         Ok(())
     }
