@@ -26,8 +26,8 @@ pub struct RobotView {
     pub id: String,
     /// Joint names in stream order.
     pub joints: Vec<String>,
-    /// Index of the gripper joint in `joints`.
-    pub gripper: Option<usize>,
+    /// Indices of the gripper joints in `joints` (one per arm, spec order).
+    pub grippers: Vec<usize>,
     /// Camera names.
     pub cameras: Vec<String>,
     /// Whether action chunks arrived (show the brain tab).
@@ -113,13 +113,20 @@ pub fn fleet_tab(robots: &[RobotView]) -> ContainerLike {
     let gripper_views = |quantity: &str| -> ContainerLike {
         let views: Vec<ContainerLike> = robots
             .iter()
-            .filter_map(|r| {
-                let g = r.joints.get(r.gripper?)?;
-                Some(
-                    TimeSeriesView::new(format!("{} gripper {quantity}", r.id))
-                        .with_origin(layout::joint_plot(&r.id, g, quantity))
-                        .into(),
-                )
+            .flat_map(|r| {
+                r.grippers.iter().filter_map(|&i| {
+                    let g = r.joints.get(i)?;
+                    let title = if r.grippers.len() == 1 {
+                        format!("{} gripper {quantity}", r.id)
+                    } else {
+                        format!("{} {g} {quantity}", r.id)
+                    };
+                    Some(
+                        TimeSeriesView::new(title)
+                            .with_origin(layout::joint_plot(&r.id, g, quantity))
+                            .into(),
+                    )
+                })
             })
             .collect();
         Grid::new(views).into()

@@ -213,7 +213,8 @@ struct RobotState {
     /// Index `(joint * 3 + quantity) * 3 + role`.
     columns: Vec<Option<Column>>,
     cameras: BTreeSet<String>,
-    gripper: Option<usize>,
+    /// Follower gripper joints (indices), from the robot spec; empty until it arrives.
+    grippers: Vec<usize>,
     episode: i64,
     offset_s: f64,
     max_t: f64,
@@ -519,11 +520,19 @@ impl Bridge {
         let (t, ep) = self.time_of(r, t_ep, role == FOLLOWER)?;
         if role == FOLLOWER {
             let st = self.robot(r);
-            let g = st.gripper.unwrap_or(js.position.len().saturating_sub(1));
-            if let (Some(a), Some(tq)) = (js.position.get(g), js.effort.get(g))
-                && st.grasp.len() < MAX_GRASP_SAMPLES
-            {
-                st.grasp.push((t_ep, *a, *tq));
+            // Every gripper's samples, pooled (the last joint until the spec arrives).
+            let last = [js.position.len().saturating_sub(1)];
+            let grippers = if st.grippers.is_empty() {
+                &last[..]
+            } else {
+                &st.grippers[..]
+            };
+            for &g in grippers {
+                if let (Some(a), Some(tq)) = (js.position.get(g), js.effort.get(g))
+                    && st.grasp.len() < MAX_GRASP_SAMPLES
+                {
+                    st.grasp.push((t_ep, *a, *tq));
+                }
             }
         }
         self.push_joint(
@@ -618,7 +627,7 @@ impl Bridge {
             let st = self.robot(r);
             st.instruction.clone_from(&m.instruction);
             if let Some(spec) = &spec {
-                st.gripper = spec.gripper_indices().first().copied();
+                st.grippers = spec.gripper_indices();
             }
         }
         if let Some(spec) = &spec {
@@ -949,7 +958,11 @@ impl Bridge {
             .map(|(id, st)| RobotView {
                 id: id.clone(),
                 joints: st.joint_names.clone(),
-                gripper: st.gripper.or_else(|| st.joint_names.len().checked_sub(1)),
+                grippers: if st.grippers.is_empty() {
+                    st.joint_names.len().checked_sub(1).into_iter().collect()
+                } else {
+                    st.grippers.clone()
+                },
                 cameras: st.cameras.iter().cloned().collect(),
                 brain: st.brain,
                 status: st.status,
