@@ -339,7 +339,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), late ticks {}",
             o.path.display(),
             o.seed,
-            stages_text(&bilat_sim::stages::STAGE_NAMES, &o.stages),
+            stages_text(o.stage_names, &o.stages),
             if o.success { "SUCCESS" } else { "FAILED" },
             o.chunks_accepted,
             o.chunks_rejected,
@@ -359,8 +359,9 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
     }
     bar.finish_and_clear();
     println!(
-        "{ok}/{} trials stacked the cup; files in {}",
+        "{ok}/{} trials {}; files in {}",
         cfg.cell.episodes,
+        cfg.cell.task.success_text(),
         cfg.cell.out.display()
     );
     Ok(())

@@ -3,6 +3,10 @@
 //! through [`crate::autonomous`], holds when none is valid, and records every trial to MCAP
 //! like a demonstration (leader = the reference the follower tracked) plus the chunks received
 //! and the controller state.
+//!
+//! One trial loop serves every cell: it runs over [`bilat_sim::cell::Cell`] and
+//! [`bilat_sim::cell::StageTracker`], sized from the robot spec (5 joints for the cup cell, 14
+//! for the bimanual ALPHA-α sponge cell), exactly as collection does.
 
 use std::collections::HashSet;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -13,15 +17,16 @@ use std::time::{Duration, Instant};
 use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
 use bilat_schemas::msg::{EdgeStatus, Header, Time};
 use bilat_schemas::robot::RobotSpec;
-use bilat_sim::camera::{Renderer, cup_cell_cameras};
-use bilat_sim::omx;
-use bilat_sim::stages::CupStages;
-use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
+use bilat_sim::camera::{Camera, Renderer};
+use bilat_sim::cell::{Cell, StageTracker};
+use bilat_sim::sponge::SpongeTwistingCell;
+use bilat_sim::stages::{CupStages, SpongeStages};
+use bilat_sim::world::{CupStackingCell, Role, STEP_S};
 use zenoh::Wait as _;
 
 use crate::EdgeError;
 use crate::autonomous::{Blend, Blender, Chunk, check_chunk};
-use crate::collect::{CollectConfig, finish_meta, gravity, start_meta};
+use crate::collect::{CollectConfig, Task, finish_meta, start_meta};
 use crate::controller::{BilateralController, Reference};
 use crate::recorder::{
     JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg, wall_clock_ns,
@@ -57,14 +62,6 @@ impl RunConfig {
 
     /// Checks the settings.
     pub fn validate(&self) -> Result<(), EdgeError> {
-        if self.cell.task != crate::collect::Task::CupStacking {
-            return Err(EdgeError::Config(format!(
-                "autonomous runs support --task cup-stacking only; {} is collection-only so far \
-                 (`bilat-edge collect --task {}`)",
-                self.cell.task.name(),
-                self.cell.task.name()
-            )));
-        }
         self.cell.validate_cell()?;
         if let Blend::Ensemble { m } = self.blend
             && !(m.is_finite() && m >= 0.0)
@@ -88,8 +85,10 @@ impl RunConfig {
 pub struct TrialOutcome {
     /// Seed.
     pub seed: u64,
-    /// Sim time each stage was reached [s].
-    pub stages: [Option<f64>; 3],
+    /// The task's stage names, in order (`pick, move, place`; `grab, lift, twist`).
+    pub stage_names: &'static [&'static str],
+    /// Sim time each stage was reached [s], one per stage name.
+    pub stages: Vec<Option<f64>>,
     /// All stages reached.
     pub success: bool,
     /// Grasp window [s].
@@ -241,7 +240,7 @@ enum Mode {
     Hold,
 }
 
-/// Runs one autonomous trial and records it.
+/// Runs one autonomous trial of the configured task and records it.
 pub fn run_trial(
     cfg: &RunConfig,
     index: usize,
@@ -249,119 +248,163 @@ pub fn run_trial(
     brains: &BrainWatch,
     progress: Progress<'_>,
 ) -> Result<TrialOutcome, EdgeError> {
-    let cell_cfg = &cfg.cell;
-    let seed = cell_cfg.seed + index as u64;
-    let path = cell_cfg.named_path("run-", index);
-    if path.exists() && !cell_cfg.force {
-        return Err(EdgeError::Config(format!(
-            "{} already exists: pass --force to overwrite it or choose another --out/--seed",
-            path.display()
-        )));
-    }
-    let robot = cell_cfg.robot_id.clone();
-    let mut cell = CupStackingCell::new(seed);
-    let spec: RobotSpec = cell.spec().clone();
-    let limits: Vec<f64> = spec.joints().map(|j| j.max_torque_nm).collect();
-    let mut controller = BilateralController::new(
-        &cell_cfg.controller,
-        &omx::NOMINAL_INERTIA_KG_M2,
-        omx::VISCOUS_FRICTION_NM_S,
-    )?;
-    let cameras = cup_cell_cameras();
-    let mut renderer = Renderer::new(&cell, cell_cfg.camera_width, cell_cfg.camera_height);
-    let mut rcfg = RecorderConfig::new(path.clone(), robot.clone(), spec.clone());
-    rcfg.autonomous = true;
-    let recorder = Recorder::start(rcfg, Some(session.clone()))?;
-    let tap = recorder.tap();
-
-    // Chunks: Zenoh callback → check → bounded queue → this loop.
-    let stats = Arc::new(ChunkStats::default());
-    let (tx, rx) = sync_channel::<Chunk>(64);
-    let trial_wall_ns = wall_clock_ns();
-    let sub = {
-        let (stats, robot, spec) = (stats.clone(), robot.clone(), spec.clone());
-        let key = Stream::ActionChunk.key(&robot);
-        session
-            .declare_subscriber(key.clone())
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                match check_chunk(&bytes, &robot, &spec, wall_clock_ns()) {
-                    Ok(c) if c.observation_sent_wall_ns < trial_wall_ns => {
-                        stats.reject("answers an observation of an earlier trial".into());
-                    }
-                    Ok(c) => {
-                        if tx.try_send(c).is_err() {
-                            stats.reject("edge chunk queue full".into());
-                        }
-                    }
-                    Err(why) => stats.reject(why),
-                }
-            })
-            .wait()
-            .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
-    };
-
-    let mut meta = start_meta(cell_cfg, &spec, &cameras, "autonomous", seed)?;
-    tap.send(TapMsg::Meta {
-        stamp_ns: 0,
-        meta: Box::new(meta.clone()),
-    })?;
-    tap.send(TapMsg::Instruction {
-        stamp_ns: 0,
-        text: cell_cfg.instruction.clone(),
-    })?;
-
-    let mut lp = Loop {
-        blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
-        mode: Mode::Hold,
-        reason: "no chunk yet".to_owned(),
-        hold: Reference::zeros(spec.dof()),
-        hold_ticks: 0,
-        round_trips: Vec::with_capacity(4096),
-        wire: Vec::with_capacity(4096),
-        last_rtt: f64::NAN,
-        max_ratio: 0.0,
-        stats,
-        robot,
-    };
-    let r = lp.run(
+    let seed = cfg.cell.seed + index as u64;
+    let trial = Trial {
         cfg,
-        &mut cell,
-        &mut controller,
-        &mut renderer,
-        &cameras,
-        &limits,
-        &tap,
-        &rx,
-        brains,
         index,
-        progress,
-    );
-    drop(sub);
-    let (stages, duration_s, late_ticks) = r;
-
-    let grasp_end = finish_meta(&mut meta, &stages, duration_s);
-    tap.send(TapMsg::Meta {
-        stamp_ns: (duration_s * 1e9) as u64,
-        meta: Box::new(meta),
-    })?;
-    drop(tap);
-    let recording: RecordingSummary = recorder.finish()?;
-    Ok(TrialOutcome {
         seed,
-        stages: stages.reached_s,
-        success: stages.success(),
-        grasp_s: stages.grasp_start_s.zip(grasp_end),
-        duration_s,
-        chunks_accepted: lp.stats.accepted.load(Ordering::Relaxed),
-        chunks_rejected: lp.stats.rejected.load(Ordering::Relaxed),
-        hold_s: lp.hold_ticks as f64 * STEP_S,
-        round_trip_s: percentiles(&mut lp.round_trips),
-        wire_s: percentiles(&mut lp.wire),
-        late_ticks,
-        path,
-        dropped: recording.dropped,
-    })
+        session,
+        brains,
+        progress,
+    };
+    match cfg.cell.task {
+        Task::CupStacking => trial.run(CupStackingCell::new(seed), CupStages::default()),
+        Task::SpongeTwisting => trial.run(SpongeTwistingCell::new(seed), SpongeStages::default()),
+    }
+}
+
+/// What one trial needs besides its cell and stage tracker.
+struct Trial<'a> {
+    cfg: &'a RunConfig,
+    index: usize,
+    seed: u64,
+    session: &'a zenoh::Session,
+    brains: &'a BrainWatch,
+    progress: Progress<'a>,
+}
+
+impl Trial<'_> {
+    /// The trial on any cell: the same chunk path, watchdog, controller and recording for every
+    /// robot, sized from the cell's spec.
+    fn run<C, S>(self, mut cell: C, stages: S) -> Result<TrialOutcome, EdgeError>
+    where
+        C: Cell,
+        S: StageTracker<C>,
+    {
+        let cfg = self.cfg;
+        let cell_cfg = &cfg.cell;
+        let seed = self.seed;
+        let path = cell_cfg.named_path("run-", self.index);
+        if path.exists() && !cell_cfg.force {
+            return Err(EdgeError::Config(format!(
+                "{} already exists: pass --force to overwrite it or choose another --out/--seed",
+                path.display()
+            )));
+        }
+        let robot = cell_cfg.robot_id.clone();
+        let spec: RobotSpec = cell.spec().clone();
+        let limits: Vec<f64> = spec.joints().map(|j| j.max_torque_nm).collect();
+        let mut controller = BilateralController::new(
+            &cell_cfg.controller,
+            &cell.nominal_inertia_kg_m2(),
+            cell.viscous_friction_nm_s(),
+        )?;
+        let cameras = cell_cfg.task.cameras();
+        let mut renderer = Renderer::new(&cell, cell_cfg.camera_width, cell_cfg.camera_height);
+        let mut rcfg = RecorderConfig::new(path.clone(), robot.clone(), spec.clone());
+        rcfg.autonomous = true;
+        let recorder = Recorder::start(rcfg, Some(self.session.clone()))?;
+        let tap = recorder.tap();
+
+        // Chunks: Zenoh callback → check → bounded queue → this loop.
+        let stats = Arc::new(ChunkStats::default());
+        let (tx, rx) = sync_channel::<Chunk>(64);
+        let trial_wall_ns = wall_clock_ns();
+        let sub = {
+            let (stats, robot, spec) = (stats.clone(), robot.clone(), spec.clone());
+            let key = Stream::ActionChunk.key(&robot);
+            self.session
+                .declare_subscriber(key.clone())
+                .callback(move |sample| {
+                    let bytes = sample.payload().to_bytes();
+                    match check_chunk(&bytes, &robot, &spec, wall_clock_ns()) {
+                        Ok(c) if c.observation_sent_wall_ns < trial_wall_ns => {
+                            stats.reject("answers an observation of an earlier trial".into());
+                        }
+                        Ok(c) => {
+                            if tx.try_send(c).is_err() {
+                                stats.reject("edge chunk queue full".into());
+                            }
+                        }
+                        Err(why) => stats.reject(why),
+                    }
+                })
+                .wait()
+                .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
+        };
+
+        let mut meta = start_meta(cell_cfg, &spec, &cameras, "autonomous", seed)?;
+        tap.send(TapMsg::Meta {
+            stamp_ns: 0,
+            meta: Box::new(meta.clone()),
+        })?;
+        tap.send(TapMsg::Instruction {
+            stamp_ns: 0,
+            text: cell_cfg.instruction.clone(),
+        })?;
+
+        let mut lp = Loop {
+            blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
+            mode: Mode::Hold,
+            reason: "no chunk yet".to_owned(),
+            hold: Reference::zeros(spec.dof()),
+            hold_ticks: 0,
+            round_trips: Vec::with_capacity(4096),
+            wire: Vec::with_capacity(4096),
+            last_rtt: f64::NAN,
+            max_ratio: 0.0,
+            stats,
+            robot,
+        };
+        let io = LoopIo {
+            cameras: &cameras,
+            limits: &limits,
+            tap: &tap,
+            rx: &rx,
+            brains: self.brains,
+            index: self.index,
+            progress: self.progress,
+        };
+        let (stages, duration_s, late_ticks) =
+            lp.run(cfg, &mut cell, stages, &mut controller, &mut renderer, &io);
+        drop(sub);
+
+        let grasp_end = finish_meta(&mut meta, &stages, duration_s);
+        tap.send(TapMsg::Meta {
+            stamp_ns: (duration_s * 1e9) as u64,
+            meta: Box::new(meta),
+        })?;
+        drop(tap);
+        let recording: RecordingSummary = recorder.finish()?;
+        Ok(TrialOutcome {
+            seed,
+            stage_names: stages.names(),
+            stages: stages.reached_s(),
+            success: stages.all_reached(),
+            grasp_s: stages.grasp_window_s().0.zip(grasp_end),
+            duration_s,
+            chunks_accepted: lp.stats.accepted.load(Ordering::Relaxed),
+            chunks_rejected: lp.stats.rejected.load(Ordering::Relaxed),
+            hold_s: lp.hold_ticks as f64 * STEP_S,
+            round_trip_s: percentiles(&mut lp.round_trips),
+            wire_s: percentiles(&mut lp.wire),
+            late_ticks,
+            path,
+            dropped: recording.dropped,
+        })
+    }
+}
+
+/// What the 1 kHz loop reads and writes besides the cell and the controller.
+struct LoopIo<'a> {
+    cameras: &'a [Camera],
+    /// Torque limit of every joint, spec order [N·m].
+    limits: &'a [f64],
+    tap: &'a crate::recorder::Tap,
+    rx: &'a Receiver<Chunk>,
+    brains: &'a BrainWatch,
+    index: usize,
+    progress: Progress<'a>,
 }
 
 /// The state of the 1 kHz loop.
@@ -410,36 +453,36 @@ impl Loop {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn run(
+    /// The trial loop on any cell. Returns the stage tracker, the trial's sim duration [s] and
+    /// the number of late ticks.
+    fn run<C, S>(
         &mut self,
         cfg: &RunConfig,
-        cell: &mut CupStackingCell,
+        cell: &mut C,
+        mut stages: S,
         controller: &mut BilateralController,
         renderer: &mut Renderer,
-        cameras: &[bilat_sim::camera::Camera],
-        limits: &[f64],
-        tap: &crate::recorder::Tap,
-        rx: &Receiver<Chunk>,
-        brains: &BrainWatch,
-        index: usize,
-        progress: Progress<'_>,
-    ) -> (CupStages, f64, u64) {
+        io: &LoopIo<'_>,
+    ) -> (S, f64, u64)
+    where
+        C: Cell,
+        S: StageTracker<C>,
+    {
         let c = &cfg.cell;
         let ticks_per_frame = (1.0 / (c.camera_rate_hz * c.controller.period_s)).round() as u64;
         let max_ticks = (c.max_duration_s / STEP_S) as u64;
-        let mut stages = CupStages::default();
-        let (mut ql, mut vl, mut qf, mut vf) = (
-            [0.0; ARM_DOF],
-            [0.0; ARM_DOF],
-            [0.0; ARM_DOF],
-            [0.0; ARM_DOF],
-        );
-        let mut reference = Reference::zeros(ARM_DOF);
+        let n = cell.spec().dof();
+        let (tap, limits) = (io.tap, io.limits);
+        // Every per-joint buffer is allocated once, here.
+        let zeros = vec![0.0; n];
+        let (mut ql, mut vl, mut qf, mut vf) =
+            (zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone());
+        let (mut gl, mut gf, mut leader_tau) = (zeros.clone(), zeros.clone(), zeros);
+        let mut reference = Reference::zeros(n);
         let mut late = 0u64;
         let mut success_since: Option<f64> = None;
-        let mut brain_was_alive = brains.count() > 0;
-        cell.read(Role::Follower, &mut qf, &mut vf);
+        let mut brain_was_alive = io.brains.count() > 0;
+        cell.read_joints(Role::Follower, &mut qf, &mut vf);
         self.hold = Reference::hold(&qf);
         tap.try_send(self.status(0.0));
         let start = Instant::now();
@@ -453,10 +496,10 @@ impl Loop {
                 late += 1;
             }
             let stamp_ns = tick * 1_000_000;
-            cell.read(Role::Leader, &mut ql, &mut vl);
-            cell.read(Role::Follower, &mut qf, &mut vf);
+            cell.read_joints(Role::Leader, &mut ql, &mut vl);
+            cell.read_joints(Role::Follower, &mut qf, &mut vf);
 
-            while let Ok(mut chunk) = rx.try_recv() {
+            while let Ok(mut chunk) = io.rx.try_recv() {
                 if chunk.t0_s > t + 0.05 {
                     self.stats.reject(format!(
                         "answers an observation at {:.3} s, later than now ({t:.3} s)",
@@ -477,7 +520,7 @@ impl Loop {
             }
             self.blender.prune(t);
 
-            let alive = brains.count() > 0;
+            let alive = io.brains.count() > 0;
             if brain_was_alive && !alive {
                 self.blender.clear();
             }
@@ -497,7 +540,7 @@ impl Loop {
                     } else {
                         format!(
                             "brain gone: no brain liveliness token at {t:.3} s ({:.2} ms after the token was lost)",
-                            brains.gone_ms_ago()
+                            io.brains.gone_ms_ago()
                         )
                     };
                     tracing::warn!("{}: hold: {}", self.robot, self.reason);
@@ -512,34 +555,31 @@ impl Loop {
                 reference = self.hold;
                 self.hold_ticks += 1;
             }
-            let gf = gravity(&qf);
+            cell.gravity_model_nm(&qf, &mut gf);
             let cmd = controller.follow(&reference, &qf, &gf, limits);
             for (i, lim) in limits.iter().enumerate() {
                 self.max_ratio = self.max_ratio.max(cmd[i].abs() / lim);
             }
-            let follower_tau: [f64; ARM_DOF] = std::array::from_fn(|j| cmd[j]);
-            // The leader arm is unused in autonomous mode: hold it up, damped.
-            let gl = gravity(&ql);
-            let leader_tau: [f64; ARM_DOF] = std::array::from_fn(|j| gl[j] - 0.01 * vl[j]);
-            cell.set_torques(Role::Follower, &follower_tau);
-            cell.set_torques(Role::Leader, &leader_tau);
+            // The leader arms are unused in autonomous mode: hold them up, damped.
+            cell.gravity_model_nm(&ql, &mut gl);
+            for j in 0..n {
+                leader_tau[j] = gl[j] - 0.01 * vl[j];
+            }
+            cell.set_joint_torques(Role::Follower, &cmd[..n]);
+            cell.set_joint_torques(Role::Leader, &leader_tau);
 
             let f = *controller.follower.state();
             tap.try_send(TapMsg::Joints {
                 stamp_ns,
                 leader: JointSample::from_slices(
-                    &reference.angle[..ARM_DOF],
-                    &reference.velocity[..ARM_DOF],
-                    &reference.torque[..ARM_DOF],
+                    &reference.angle[..n],
+                    &reference.velocity[..n],
+                    &reference.torque[..n],
                 ),
-                follower: JointSample::from_slices(
-                    &f.angle[..ARM_DOF],
-                    &f.velocity[..ARM_DOF],
-                    &f.torque[..ARM_DOF],
-                ),
+                follower: JointSample::from_slices(&f.angle[..n], &f.velocity[..n], &f.torque[..n]),
             });
             if tick % ticks_per_frame == 0 {
-                for (k, cam) in cameras.iter().enumerate() {
+                for (k, cam) in io.cameras.iter().enumerate() {
                     let mut rgb = vec![0u8; 3 * c.camera_width * c.camera_height];
                     renderer.render(cell, cam, &mut rgb);
                     tap.try_send(TapMsg::Image {
@@ -551,12 +591,12 @@ impl Loop {
                     });
                 }
             }
-            cell.step();
+            cell.step_world();
             stages.update(cell);
             if tick % 100 == 0 {
                 tap.try_send(self.status(t));
-                progress(
-                    index,
+                (io.progress)(
+                    io.index,
                     t,
                     match self.mode {
                         Mode::Autonomous => "autonomous",
@@ -564,7 +604,7 @@ impl Loop {
                     },
                 );
             }
-            if stages.success() {
+            if stages.all_reached() {
                 let since = *success_since.get_or_insert(t);
                 if t - since >= cfg.settle_s {
                     break;

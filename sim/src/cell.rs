@@ -1,7 +1,8 @@
 //! What the edge needs from a simulated cell, its operator and its stage detector, whatever the
 //! robot: joint streams in spec order (all arms of a role, `spec.dof()` values), the identified
 //! model the controller's observers use, and the task's stages. The cup-stacking and the
-//! sponge-twisting cells implement these, so collection has one code path for both.
+//! sponge-twisting cells implement these, so collection (`bilat-edge collect`) and autonomous
+//! trials (`bilat-edge run`) each have one code path for both.
 
 use bilat_schemas::robot::RobotSpec;
 
@@ -60,7 +61,8 @@ pub trait StageTracker<C: ?Sized> {
     fn reached_s(&self) -> Vec<Option<f64>>;
     /// Grasp window (start, end of the first loss of grip after it started) [s].
     fn grasp_window_s(&self) -> (Option<f64>, Option<f64>);
-    /// Every stage reached.
+    /// Every stage reached (checked every tick of a trial: implementations override it
+    /// without allocating).
     fn all_reached(&self) -> bool {
         self.reached_s().iter().all(Option::is_some)
     }

@@ -109,6 +109,9 @@ impl crate::cell::StageTracker<CupStackingCell> for CupStages {
     fn grasp_window_s(&self) -> (Option<f64>, Option<f64>) {
         (self.grasp_start_s, self.grasp_end_s)
     }
+    fn all_reached(&self) -> bool {
+        self.reached_s.iter().all(Option::is_some)
+    }
 }
 
 /// Stage names of sponge twisting, in order.
@@ -208,5 +211,8 @@ impl crate::cell::StageTracker<SpongeTwistingCell> for SpongeStages {
     }
     fn grasp_window_s(&self) -> (Option<f64>, Option<f64>) {
         (self.grasp_start_s, self.grasp_end_s)
+    }
+    fn all_reached(&self) -> bool {
+        self.reached_s.iter().all(Option::is_some)
     }
 }

@@ -4,6 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+pub mod replay;
+
 /// A release binary of the workspace, built if missing or stale (integration tests of another
 /// package do not build it).
 pub fn bin(package: &str, name: &str) -> PathBuf {
