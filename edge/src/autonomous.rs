@@ -440,6 +440,40 @@ mod tests {
         assert!((r.angle[0] - 1.0).abs() < 1e-12);
     }
 
+    /// The checks are sized from the spec: the 14-joint ALPHA-α robot accepts its own chunks,
+    /// blends all 14 joints, and rejects a cup-sized (5-joint) chunk.
+    #[test]
+    fn bimanual_chunks_are_checked_against_their_own_spec() {
+        let alpha = RobotSpec::alpha_alpha();
+        let robot = RobotId::new("cell-1").unwrap();
+        let dof = alpha.dof();
+        assert_eq!(dof, 14);
+        let steps = 10;
+        let mid: Vec<f64> = alpha
+            .joints()
+            .map(|j| 0.5 * (j.lower_rad + j.upper_rad))
+            .collect();
+        let m = ActionChunk {
+            joint_names: alpha.joint_names(),
+            angle: (0..steps).flat_map(|_| mid.iter().copied()).collect(),
+            velocity: vec![0.0; steps * dof],
+            torque: vec![0.01; steps * dof],
+            steps: steps as u32,
+            ..chunk_msg("cell-1", 0.0, steps, 0.0)
+        };
+        let c = check_chunk(&cdr::encode(&m).unwrap(), &robot, &alpha, 0).unwrap();
+        assert_eq!(c.dof, 14);
+        let mut b = Blender::new(Blend::default(), dof, 4);
+        b.push(c);
+        let mut r = Reference::zeros(dof);
+        assert!(b.reference(0.05, &mut r));
+        assert_eq!(&r.angle[..dof], &mid[..]);
+        assert!((r.torque[13] - 0.01).abs() < 1e-12);
+        let cup = cdr::encode(&chunk_msg("cell-1", 0.0, steps, 0.0)).unwrap();
+        let err = check_chunk(&cup, &robot, &alpha, 0).unwrap_err();
+        assert!(err.contains("robot spec"), "{err}");
+    }
+
     #[test]
     fn capacity_and_pruning() {
         let dof = spec().dof();
