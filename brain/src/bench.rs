@@ -1,6 +1,7 @@
 //! `bilat-brain bench`: inference latency per chunk (batch 1 and 8) and training samples/s of
 //! the ACT policy for the `cpu` and `paper` configurations at the demo's shapes (3 cameras,
-//! OpenManipulator-X state, 256-dim language), peak memory, and — when a PyTorch environment is
+//! OpenManipulator-X state, 256-dim language) and the `cpu` config at the bimanual ALPHA-α
+//! cell's (4 cameras, 84 values), peak memory, and — when a PyTorch environment is
 //! given — the same figures from the PyTorch reference of the same architecture
 //! (`brain/bench/act_torch.py`), run on the same machine in the same run, with ratios.
 //! Prints figures; asserts nothing.
@@ -32,6 +33,17 @@ pub fn demo_shapes(mut cfg: ActConfig) -> ActConfig {
     cfg.cameras = 3;
     cfg.state_dim = 15;
     cfg.action_dim = 15;
+    cfg.language_dim = 256;
+    cfg
+}
+
+/// The bimanual ALPHA-α cell's shapes (4 cameras, 14 joints × (θ, θ̇, τ) per role: 84 values
+/// over leader and follower) applied to a named config.
+pub fn bimanual_shapes(mut cfg: ActConfig) -> ActConfig {
+    let spec = bilat_schemas::robot::RobotSpec::alpha_alpha();
+    cfg.cameras = spec.cameras.len();
+    cfg.state_dim = spec.state_dim();
+    cfg.action_dim = spec.state_dim();
     cfg.language_dim = 256;
     cfg
 }
@@ -169,7 +181,10 @@ pub fn run(paper: bool, torch: Option<PathBuf>, workers: usize) -> Result<(), Br
         "bilat-brain bench (CPU, candle, {} threads per operation, batches split over {workers} workers)",
         candle_core::utils::get_num_threads()
     );
-    let mut configs = vec![("cpu", demo_shapes(ActConfig::cpu()), 20, 6)];
+    let mut configs = vec![
+        ("cpu", demo_shapes(ActConfig::cpu()), 20, 6),
+        ("cpu, ALPHA-α", bimanual_shapes(ActConfig::cpu()), 20, 6),
+    ];
     if paper {
         configs.push(("paper", demo_shapes(ActConfig::paper()), 5, 3));
     }
@@ -177,10 +192,11 @@ pub fn run(paper: bool, torch: Option<PathBuf>, workers: usize) -> Result<(), Br
         cfg.validate()?;
         let ours = measure(&cfg, infer_runs, train_steps, workers)?;
         println!(
-            "  {name:<5} {}x{}x{} cameras: inference {:8.1} ms/chunk at batch 1, {:8.1} ms at batch 8; training {:7.1} ms/step = {:6.1} samples/s (batch {})",
+            "  {name:<12} {} cameras {}x{}, state {}: inference {:8.1} ms/chunk at batch 1, {:8.1} ms at batch 8; training {:7.1} ms/step = {:6.1} samples/s (batch {})",
             cfg.cameras,
             cfg.image_height,
             cfg.image_width,
+            cfg.state_dim,
             ours.infer_b1_ms,
             ours.infer_b8_ms,
             ours.train_step_ms,

@@ -787,7 +787,11 @@ fn trial_line(line: &str) -> Option<(String, serde_json::Value)> {
     let v: serde_json::Value = serde_json::from_str(line.trim()).ok()?;
     let seed = v.get("seed")?.as_u64()?;
     let stages = v.get("stages")?.as_array()?;
-    let names = ["pick", "move", "place"];
+    // The edge names its task's stages (`stage_names`); older lines were the cup's.
+    let names: Vec<&str> = match v.get("stage_names").and_then(serde_json::Value::as_array) {
+        Some(n) => n.iter().filter_map(serde_json::Value::as_str).collect(),
+        None => vec!["pick", "move", "place"],
+    };
     let st: Vec<String> = stages
         .iter()
         .enumerate()
@@ -1067,6 +1071,11 @@ mod tests {
             Some("seed 1003  pick ✓ 7.5s  move ✗  place ✗  (hold 0.25 s)")
         );
         assert_eq!(trial_line("3/5 trials stacked the cup"), None);
+        let sponge = r#"{"seed":4,"stages":[4.6,7.9,null],"stage_names":["grab","lift","twist"]}"#;
+        assert_eq!(
+            trial_line(sponge).map(|t| t.0).as_deref(),
+            Some("seed 4  grab ✓ 4.6s  lift ✓ 7.9s  twist ✗")
+        );
         let t = [
             serde_json::json!({"late_ticks": 10, "duration_s": 2.0}),
             serde_json::json!({"late_ticks": 50, "duration_s": 4.0}),

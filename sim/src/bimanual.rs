@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::GripIntent;
+use crate::operator::{GripIntent, OperatorParams};
 use crate::physics::min_jerk;
 use crate::sponge::{SpongeLayout, to_base_frame};
 
@@ -26,32 +26,21 @@ pub const SPONGE_INSTRUCTIONS: [&str; 2] = ["softly twist the sponge", "strongly
 /// Operator parameters (the defaults are what the calibration was done with).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BimanualParams {
-    /// Bandwidth of each hand on its coupled pair [rad/s].
-    pub hand_bandwidth_rad_s: f64,
-    /// Damping ratio of the hands [–].
-    pub hand_damping_ratio: f64,
-    /// Soft grip torque range at joint7 [N·m].
-    pub soft_grip_nm: (f64, f64),
-    /// Strong grip torque range at joint7 [N·m].
-    pub strong_grip_nm: (f64, f64),
+    /// The hands, grip ranges (at joint7) and tremor, as the one-arm operator's.
+    pub hand: OperatorParams,
     /// Range of the twist each hand turns (joint6) [rad].
     pub twist_rad: (f64, f64),
-    /// Tremor amplitude on the arm reference [rad].
-    pub tremor_rad: f64,
-    /// Tremor of the grip torque, relative [–].
-    pub grip_tremor: f64,
 }
 
 impl Default for BimanualParams {
     fn default() -> Self {
         Self {
-            hand_bandwidth_rad_s: 12.0,
-            hand_damping_ratio: 0.9,
-            soft_grip_nm: (0.05, 0.075),
-            strong_grip_nm: (0.19, 0.25),
+            hand: OperatorParams {
+                soft_grip_nm: (0.05, 0.075),
+                strong_grip_nm: (0.19, 0.25),
+                ..OperatorParams::default()
+            },
             twist_rad: (0.42, 0.52),
-            tremor_rad: 0.001,
-            grip_tremor: 0.03,
         }
     }
 }
@@ -162,17 +151,17 @@ impl BimanualOperator {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0B1_3A7E);
         let (lo, hi) = match intent {
-            GripIntent::Soft => params.soft_grip_nm,
-            GripIntent::Strong => params.strong_grip_nm,
+            GripIntent::Soft => params.hand.soft_grip_nm,
+            GripIntent::Strong => params.hand.strong_grip_nm,
         };
         let base_grip = rng.random_range(lo..hi);
         let grip_nm = [0, 1].map(|_| (base_grip * rng.random_range(0.96..1.04)).clamp(lo, hi));
-        let w = params.hand_bandwidth_rad_s;
+        let w = params.hand.hand_bandwidth_rad_s;
         let kf = force_gain.max(1e-3);
         let wj = |j: usize| w * WRIST_BANDWIDTH_FACTOR[j];
         let stiffness = std::array::from_fn(|j| wj(j) * wj(j) * 2.0 * inertia[j] / kf);
         let damping = std::array::from_fn(|j| {
-            2.0 * params.hand_damping_ratio * wj(j) * 2.0 * inertia[j] / kf
+            2.0 * params.hand.hand_damping_ratio * wj(j) * 2.0 * inertia[j] / kf
         });
         let gw = 2.0 * w;
         let gripper_k = gw * gw * 2.0 * inertia[6] / kf;
@@ -295,7 +284,7 @@ impl BimanualOperator {
         phase: SpongePhase,
     ) -> f64 {
         let tremor = 1.0
-            + self.params.grip_tremor
+            + self.params.hand.grip_tremor
                 * (std::f64::consts::TAU * self.tremor_hz[arm][6] * t_s
                     + self.tremor_phase[arm][6])
                     .sin();
@@ -346,7 +335,7 @@ impl TeleopOperator for BimanualOperator {
         for (arm, goal) in goal.iter().enumerate() {
             let o = arm * ARM_JOINTS;
             for j in 0..REVOLUTE_JOINTS {
-                let tremor = self.params.tremor_rad
+                let tremor = self.params.hand.tremor_rad
                     * (std::f64::consts::TAU * self.tremor_hz[arm][j] * t_s
                         + self.tremor_phase[arm][j])
                         .sin();
@@ -439,10 +428,10 @@ mod tests {
         );
         assert_ne!(a.grip_targets_nm(), b.grip_targets_nm());
         for g in a.grip_targets_nm() {
-            assert!((p.soft_grip_nm.0..=p.soft_grip_nm.1).contains(&g));
+            assert!((p.hand.soft_grip_nm.0..=p.hand.soft_grip_nm.1).contains(&g));
         }
         for g in s.grip_targets_nm() {
-            assert!((p.strong_grip_nm.0..=p.strong_grip_nm.1).contains(&g));
+            assert!((p.hand.strong_grip_nm.0..=p.hand.strong_grip_nm.1).contains(&g));
         }
         assert_eq!(a.phase(), SpongePhase::Settle);
         assert!(

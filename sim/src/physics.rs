@@ -237,3 +237,20 @@ pub fn min_jerk(s: f64) -> f64 {
     let s = s.clamp(0.0, 1.0);
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
+
+/// Attaches a massless collider (the body's mass and inertia are set on the body) to `body`
+/// and lists it to be drawn by the cameras in `rgb`.
+pub fn attach_drawn(
+    world: &mut PhysicsWorld,
+    drawables: &mut Vec<crate::world::Drawable>,
+    body: RigidBodyHandle,
+    builder: ColliderBuilder,
+    rgb: crate::world::Rgb,
+) -> ColliderHandle {
+    let collider =
+        world
+            .colliders
+            .insert_with_parent(builder.density(0.0), body, &mut world.bodies);
+    drawables.push(crate::world::Drawable { collider, rgb });
+    collider
+}

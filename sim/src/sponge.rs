@@ -28,7 +28,7 @@ use rapier3d::prelude::*;
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::camera::{Camera, Mount, Scene};
 use crate::cell::Cell;
-use crate::physics::{self, GRAVITY_M_S2, new_world, rod_inertia, to_na, v3};
+use crate::physics::{self, GRAVITY_M_S2, attach_drawn, new_world, rod_inertia, to_na, v3};
 use crate::world::{Drawable, Rgb, Role};
 
 /// Distance of each arm's base from the cell centre along x [m].
@@ -700,17 +700,11 @@ fn build_arm(
         } else {
             [200, 70, 60]
         };
-        let mut add = |world: &mut PhysicsWorld,
-                       body: RigidBodyHandle,
-                       builder: ColliderBuilder,
-                       rgb: Rgb| {
-            let c =
-                world
-                    .colliders
-                    .insert_with_parent(builder.density(0.0), body, &mut world.bodies);
-            drawables.push(Drawable { collider: c, rgb });
-            c
-        };
+        let mut add =
+            |world: &mut PhysicsWorld,
+             body: RigidBodyHandle,
+             builder: ColliderBuilder,
+             rgb: Rgb| attach_drawn(world, drawables, body, builder, rgb);
         add(
             world,
             bodies[0],

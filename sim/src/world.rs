@@ -19,7 +19,7 @@ use rapier3d::prelude::*;
 
 use crate::omx;
 pub use crate::physics::STEP_S;
-use crate::physics::{self, new_world, rod_inertia, to_na, v3};
+use crate::physics::{self, attach_drawn, new_world, rod_inertia, to_na, v3};
 /// Number of joints per arm (4 revolute + gripper motor).
 pub const ARM_DOF: usize = 5;
 /// Cup height [m].
@@ -602,17 +602,11 @@ fn build_arm(world: &mut PhysicsWorld, follower: bool, drawables: &mut Vec<Drawa
     if follower {
         let grey = [60, 60, 70];
         let blue = [40, 90, 200];
-        let mut add = |world: &mut PhysicsWorld,
-                       body: RigidBodyHandle,
-                       builder: ColliderBuilder,
-                       rgb: Rgb| {
-            let c =
-                world
-                    .colliders
-                    .insert_with_parent(builder.density(0.0), body, &mut world.bodies);
-            drawables.push(Drawable { collider: c, rgb });
-            c
-        };
+        let mut add =
+            |world: &mut PhysicsWorld,
+             body: RigidBodyHandle,
+             builder: ColliderBuilder,
+             rgb: Rgb| attach_drawn(world, drawables, body, builder, rgb);
         add(
             world,
             bodies[0],
