@@ -9,13 +9,6 @@ use std::process::{Command, Output};
 mod common;
 use common::{bin, text, tmp};
 
-fn edge(args: &[&str]) -> Output {
-    Command::new(bin("bilat-edge", "bilat-edge"))
-        .args(args)
-        .output()
-        .expect("bilat-edge")
-}
-
 fn brain(args: &[&str]) -> Output {
     Command::new(bin("bilat-brain", "bilat-brain"))
         .args(args)
@@ -24,23 +17,8 @@ fn brain(args: &[&str]) -> Output {
 }
 
 fn collect(out: &Path) {
-    for (instruction, seed) in [
-        ("softly grasp the cup", "1"),
-        ("strongly grasp the cup", "11"),
-    ] {
-        let o = edge(&[
-            "collect",
-            "--instruction",
-            instruction,
-            "--episodes",
-            "2",
-            "--seed",
-            seed,
-            "--no-zenoh",
-            "--out",
-            out.to_str().expect("utf8"),
-        ]);
-        assert!(o.status.success(), "{}", text(&o));
+    for (instruction, seed) in [("softly grasp the cup", 1), ("strongly grasp the cup", 11)] {
+        common::collect("cup-stacking", instruction, 2, seed, out);
     }
 }
 

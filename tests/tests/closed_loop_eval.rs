@@ -90,29 +90,13 @@ fn check_model(m: &Value, trials: u64) {
 
 #[test]
 fn evaluate_runs_trials_scores_them_and_writes_the_report() {
-    let edge = bin("bilat-edge", "bilat-edge");
     let brain = bin("bilat-brain", "bilat-brain");
     let _dash = bin("bilat-dashboards", "bilat-dash"); // evaluate finds it next to bilat-brain
     let dir = tmp("closed-loop-eval");
     let demos = dir.join("demos");
     let mut demo_ok = 0;
-    for (instruction, seed) in [(SOFT, "1"), (STRONG, "2")] {
-        let o = run(
-            &edge,
-            &[
-                "collect",
-                "--instruction",
-                instruction,
-                "--episodes",
-                "1",
-                "--seed",
-                seed,
-                "--no-zenoh",
-                "--out",
-                s(&demos),
-            ],
-        );
-        assert!(o.status.success(), "{}", text(&o));
+    for (instruction, seed) in [(SOFT, 1), (STRONG, 2)] {
+        let o = common::collect("cup-stacking", instruction, 1, seed, &demos);
         if text(&o).contains("1/1 episodes stacked") {
             demo_ok += 1;
         }

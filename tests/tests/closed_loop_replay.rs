@@ -15,29 +15,20 @@ use bilat_schemas::msg::JointState;
 
 mod common;
 use common::replay::{ReplayBrain, grasp_torque_nm, only_mcap, topic};
-use common::{bin, text, tmp};
+use common::{bin, collect, text, tmp};
 
 #[test]
 fn replaying_a_demonstration_through_the_closed_loop_stacks_the_cup() {
     let robot = "replay-1";
     let (instruction, seed) = ("strongly grasp the cup", "7");
     let demo_dir = tmp("replay-demo");
-    let o = Command::new(bin("bilat-edge", "bilat-edge"))
-        .args([
-            "collect",
-            "--instruction",
-            instruction,
-            "--episodes",
-            "1",
-            "--seed",
-            seed,
-            "--no-zenoh",
-            "--out",
-        ])
-        .arg(&demo_dir)
-        .output()
-        .expect("bilat-edge collect");
-    assert!(o.status.success(), "{}", text(&o));
+    collect(
+        "cup-stacking",
+        instruction,
+        1,
+        seed.parse().expect("seed"),
+        &demo_dir,
+    );
     let demo = only_mcap(&demo_dir);
     let leader: Vec<JointState> = topic(&demo, "/leader/joint_state");
     assert!(leader.len() > 5000);

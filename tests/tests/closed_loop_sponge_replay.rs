@@ -14,7 +14,7 @@ use bilat_schemas::robot::RobotSpec;
 
 mod common;
 use common::replay::{ReplayBrain, grasp_torque_nm, only_mcap, topic};
-use common::{bin, text, tmp};
+use common::{bin, collect, text, tmp};
 
 #[test]
 fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() {
@@ -24,24 +24,13 @@ fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() 
     let dof = spec.dof();
     assert_eq!(dof, 14);
     let demo_dir = tmp("sponge-replay-demo");
-    let o = Command::new(bin("bilat-edge", "bilat-edge"))
-        .args([
-            "collect",
-            "--task",
-            "sponge-twisting",
-            "--instruction",
-            instruction,
-            "--episodes",
-            "1",
-            "--seed",
-            seed,
-            "--no-zenoh",
-            "--out",
-        ])
-        .arg(&demo_dir)
-        .output()
-        .expect("bilat-edge collect");
-    assert!(o.status.success(), "{}", text(&o));
+    let o = collect(
+        "sponge-twisting",
+        instruction,
+        1,
+        seed.parse().expect("seed"),
+        &demo_dir,
+    );
     assert!(
         text(&o).contains("1/1 episodes twisted the sponge"),
         "the demonstration itself failed:\n{}",

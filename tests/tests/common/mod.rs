@@ -19,6 +19,25 @@ pub fn bin(package: &str, name: &str) -> PathBuf {
     dir.join(name)
 }
 
+/// `bilat-edge collect --task <task> --instruction <instruction> --episodes <episodes> --seed
+/// <seed> --no-zenoh --out <out>`, asserted to succeed; its output.
+pub fn collect(task: &str, instruction: &str, episodes: u32, seed: u64, out: &Path) -> Output {
+    let o = Command::new(bin("bilat-edge", "bilat-edge"))
+        .args(["collect", "--task", task, "--instruction", instruction])
+        .args([
+            "--episodes",
+            &episodes.to_string(),
+            "--seed",
+            &seed.to_string(),
+        ])
+        .args(["--no-zenoh", "--out"])
+        .arg(out)
+        .output()
+        .expect("bilat-edge collect");
+    assert!(o.status.success(), "{}", text(&o));
+    o
+}
+
 /// A fresh temporary folder.
 pub fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("bilat-bb-{name}-{}", std::process::id()));
