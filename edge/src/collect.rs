@@ -352,15 +352,7 @@ where
     let tap = recorder.tap();
     let wall = Instant::now();
 
-    let mut meta = start_meta(cfg, &spec, &cameras, "teleop", seed)?;
-    tap.send(TapMsg::Meta {
-        stamp_ns: 0,
-        meta: Box::new(meta.clone()),
-    })?;
-    tap.send(TapMsg::Instruction {
-        stamp_ns: 0,
-        text: cfg.instruction.clone(),
-    })?;
+    let mut meta = begin_episode(&tap, cfg, &spec, &cameras, "teleop", seed)?;
 
     let ticks_per_frame = (1.0 / (cfg.camera_rate_hz * cfg.controller.period_s)).round() as u64;
     let max_ticks = (cfg.max_duration_s / STEP_S) as u64;
@@ -450,6 +442,28 @@ where
         fidelity: fid.finish(),
         recording,
     })
+}
+
+/// Starts an episode's recording: its [`start_meta`] and its instruction, both at t = 0, to
+/// the tap. Returns the metadata, for [`finish_meta`].
+pub fn begin_episode(
+    tap: &crate::recorder::Tap,
+    cfg: &CollectConfig,
+    spec: &bilat_schemas::robot::RobotSpec,
+    cameras: &[bilat_sim::camera::Camera],
+    mode: &str,
+    seed: u64,
+) -> Result<EpisodeMeta, EdgeError> {
+    let meta = start_meta(cfg, spec, cameras, mode, seed)?;
+    tap.send(TapMsg::Meta {
+        stamp_ns: 0,
+        meta: Box::new(meta.clone()),
+    })?;
+    tap.send(TapMsg::Instruction {
+        stamp_ns: 0,
+        text: cfg.instruction.clone(),
+    })?;
+    Ok(meta)
 }
 
 /// The metadata written at the start of an episode (teleop or autonomous); the outcome fields

@@ -26,7 +26,7 @@ use zenoh::Wait as _;
 
 use crate::EdgeError;
 use crate::autonomous::{Blend, Blender, Chunk, check_chunk};
-use crate::collect::{CollectConfig, Task, finish_meta, start_meta};
+use crate::collect::{CollectConfig, Task, begin_episode, finish_meta};
 use crate::controller::{BilateralController, Reference};
 use crate::recorder::{
     JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg, wall_clock_ns,
@@ -333,15 +333,7 @@ impl Trial<'_> {
                 .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
         };
 
-        let mut meta = start_meta(cell_cfg, &spec, &cameras, "autonomous", seed)?;
-        tap.send(TapMsg::Meta {
-            stamp_ns: 0,
-            meta: Box::new(meta.clone()),
-        })?;
-        tap.send(TapMsg::Instruction {
-            stamp_ns: 0,
-            text: cell_cfg.instruction.clone(),
-        })?;
+        let mut meta = begin_episode(&tap, cell_cfg, &spec, &cameras, "autonomous", seed)?;
 
         let mut lp = Loop {
             blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
