@@ -45,6 +45,14 @@ impl Default for Blend {
 /// touch −1.79); the follower cannot go there anyway, so the reference is saturated. Farther
 /// out the chunk is rejected as wrong.
 pub const ANGLE_SATURATION_RAD: f64 = 0.3;
+/// How far over a joint's torque limit a predicted torque may be (as a multiple of the limit)
+/// and still be accepted, saturated to the limit. The torques a policy learns are the
+/// operator's force estimates (RFOB) of the demonstrations, which exceed the actuator limit
+/// where the operator pushes the follower into something (measured: up to 34 N·m on an
+/// ALPHA-α elbow whose limit is 10 N·m, as the fingers met the table coming down behind the
+/// sponge); the follower's drive saturates there anyway. Farther out the chunk is rejected as
+/// wrong.
+pub const TORQUE_SATURATION_FACTOR: f64 = 4.0;
 /// Slack factor on the velocity limits when checking a chunk.
 pub const VELOCITY_SLACK: f64 = 1.5;
 /// Longest chunk accepted [actions].
@@ -185,13 +193,15 @@ pub fn check_chunk(
                     j.name, j.max_velocity_rad_s
                 ));
             }
-            if t.abs() > j.max_torque_nm {
+            if t.abs() > j.max_torque_nm * TORQUE_SATURATION_FACTOR {
                 return Err(format!(
-                    "{} torque {t:.3} N·m at step {s} over its limit {:.3}",
+                    "{} torque {t:.3} N·m at step {s} over {TORQUE_SATURATION_FACTOR}× its \
+                     limit {:.3}",
                     j.name, j.max_torque_nm
                 ));
             }
             m.angle[s * dof + k] = a.clamp(j.lower_rad, j.upper_rad);
+            m.torque[s * dof + k] = t.clamp(-j.max_torque_nm, j.max_torque_nm);
         }
     }
     Ok(Chunk {
@@ -391,6 +401,26 @@ mod tests {
         );
         m.angle[3] = j4.lower_rad - ANGLE_SATURATION_RAD - 0.01;
         assert!(check(&m).unwrap_err().contains("limits"));
+    }
+
+    #[test]
+    fn torque_over_the_limit_is_saturated_and_far_over_is_rejected() {
+        let s = spec();
+        let j2 = s.joints().nth(1).unwrap().clone();
+        let mut m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        m.torque[1] = 2.0 * j2.max_torque_nm;
+        m.torque[5 + 1] = -1.5 * j2.max_torque_nm;
+        let c = check(&m).unwrap();
+        assert_eq!(c.torque[1], j2.max_torque_nm);
+        assert_eq!(c.torque[5 + 1], -j2.max_torque_nm);
+        assert_eq!(
+            c.torque[10 + 1],
+            m.torque[10 + 1],
+            "in-range values are untouched"
+        );
+        m.torque[1] = (TORQUE_SATURATION_FACTOR + 0.1) * j2.max_torque_nm;
+        let e = check(&m).unwrap_err();
+        assert!(e.contains("torque") && e.contains(&j2.name), "{e}");
     }
 
     #[test]

@@ -37,7 +37,10 @@ impl Default for BimanualParams {
         Self {
             hand: OperatorParams {
                 soft_grip_nm: (0.05, 0.075),
-                strong_grip_nm: (0.19, 0.25),
+                // Strong grips of 0.19–0.25 N·m squeezed a half to about its height and it
+                // turned over in the fingers as the twist began (measured over seeds 0–11:
+                // 5/12 strong demonstrations twisted; with 0.16–0.19, 12/12).
+                strong_grip_nm: (0.16, 0.19),
                 ..OperatorParams::default()
             },
             twist_rad: (0.42, 0.52),
