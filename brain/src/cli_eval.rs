@@ -14,7 +14,7 @@ use bilat_brain::text::EncoderKind;
 #[derive(clap::Args, Debug)]
 pub struct EvaluateArgs {
     /// Task run by `bilat-edge run`.
-    #[arg(long, default_value = "cup-stacking", value_parser = ["cup-stacking"])]
+    #[arg(long, default_value = "cup-stacking", value_parser = ["cup-stacking", "sponge-twisting"])]
     task: String,
     /// Checkpoint folders, comma-separated (each labelled by its encoder).
     #[arg(
@@ -63,9 +63,14 @@ pub struct EvaluateArgs {
 /// `bilat-brain demo`.
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
-    /// Output folder (reused on a second run: complete steps are skipped).
-    #[arg(long, default_value = "demo-out")]
-    out: PathBuf,
+    /// The experiment: cup stacking (Table I, "softly/strongly grasp the cup") or sponge
+    /// twisting on the bimanual ALPHA-α (Table II, "softly/strongly twist the sponge").
+    #[arg(long, value_enum, default_value_t = demo::DemoTask::CupStacking)]
+    task: demo::DemoTask,
+    /// Output folder (reused on a second run: complete steps are skipped; default demo-out, or
+    /// demo-out-sponge for sponge twisting).
+    #[arg(long)]
+    out: Option<PathBuf>,
     /// Demonstrations per instruction.
     #[arg(long, default_value_t = demo::DEMO_EPISODES)]
     demos: usize,
@@ -146,8 +151,15 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
 
 /// `bilat-brain demo`.
 pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
+    let out = a.out.unwrap_or_else(|| {
+        PathBuf::from(match a.task {
+            demo::DemoTask::CupStacking => "demo-out",
+            demo::DemoTask::SpongeTwisting => "demo-out-sponge",
+        })
+    });
     let cfg = DemoConfig {
-        out: a.out,
+        task: a.task,
+        out,
         demos: a.demos,
         demo_seed: a.demo_seed,
         train_steps: a.train_steps,

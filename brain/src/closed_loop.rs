@@ -889,9 +889,14 @@ impl std::fmt::Display for Report {
                 _ => format!("{i:?} –"),
             })
             .collect();
+        let table = if self.task == "sponge-twisting" {
+            "Table II"
+        } else {
+            "Table I"
+        };
         writeln!(
             f,
-            "Table I — {}: {} trial(s) per instruction and encoder{}",
+            "{table} — {}: {} trial(s) per instruction and encoder{}",
             self.task,
             self.trials,
             if self.rescored {

@@ -1,8 +1,9 @@
 //! `bilat-brain demo`: the whole pipeline in one command — collect soft and strong
 //! demonstrations (`bilat-edge collect`), train Bi-ACT (`--encoder none`) and Bi-LAT (the
 //! embedded `hashed` encoder, plus every encoder whose weights are present here) with
-//! `bilat-brain train`, evaluate them in closed loop ([`crate::closed_loop`]), print Table I and
-//! save a Rerun recording of one trial (`bilat-dash replay --save`).
+//! `bilat-brain train`, evaluate them in closed loop ([`crate::closed_loop`]), print the paper's
+//! table (Table I for cup stacking, Table II for sponge twisting: `--task`) and save a Rerun
+//! recording of one trial (`bilat-dash replay --save`).
 //!
 //! ```text
 //! <out>/demos/*.mcap              the demonstrations (trained on)
@@ -31,14 +32,48 @@ use crate::text::{self, EncoderKind};
 pub const DEMO_TRAIN_STEPS: u64 = 3000;
 /// Demonstrations per instruction.
 pub const DEMO_EPISODES: usize = 3;
-/// The soft instruction.
+/// The soft instruction of cup stacking.
 pub const SOFT: &str = "softly grasp the cup";
-/// The strong instruction.
+/// The strong instruction of cup stacking.
 pub const STRONG: &str = "strongly grasp the cup";
+/// The soft instruction of sponge twisting.
+pub const SOFT_TWIST: &str = "softly twist the sponge";
+/// The strong instruction of sponge twisting.
+pub const STRONG_TWIST: &str = "strongly twist the sponge";
+
+/// The experiments of the paper the demo runs (`bilat-edge collect/run --task`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DemoTask {
+    /// Unimanual cup stacking on OpenManipulator-X (Table I).
+    #[default]
+    CupStacking,
+    /// Bimanual sponge twisting on ALPHA-α (Table II).
+    SpongeTwisting,
+}
+
+impl DemoTask {
+    /// Name as `bilat-edge --task` takes it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DemoTask::CupStacking => "cup-stacking",
+            DemoTask::SpongeTwisting => "sponge-twisting",
+        }
+    }
+
+    /// The soft and the strong instruction.
+    pub fn instructions(self) -> [&'static str; 2] {
+        match self {
+            DemoTask::CupStacking => [SOFT, STRONG],
+            DemoTask::SpongeTwisting => [SOFT_TWIST, STRONG_TWIST],
+        }
+    }
+}
 
 /// Settings of the demo.
 #[derive(Debug, Clone)]
 pub struct DemoConfig {
+    /// The experiment. Default cup stacking.
+    pub task: DemoTask,
     /// Output folder. Default `demo-out`.
     pub out: PathBuf,
     /// Demonstrations per instruction. Default [`DEMO_EPISODES`].
@@ -66,6 +101,7 @@ pub struct DemoConfig {
 impl Default for DemoConfig {
     fn default() -> Self {
         Self {
+            task: DemoTask::default(),
             out: PathBuf::from("demo-out"),
             demos: DEMO_EPISODES,
             demo_seed: 0,
@@ -213,11 +249,13 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     }
 
     // 1. Demonstrations.
+    let [soft, strong] = cfg.task.instructions();
     clock.stage(
         1,
         &format!(
-            "collecting {n} × {SOFT:?} and {n} × {STRONG:?} demonstrations (bilat-edge collect) \
-             into {}, and one more pair to validate on into {}",
+            "collecting {n} × {soft:?} and {n} × {strong:?} demonstrations (bilat-edge collect \
+             --task {}) into {}, and one more pair to validate on into {}",
+            cfg.task.name(),
             demos.display(),
             demos_val.display(),
             n = cfg.demos
@@ -401,7 +439,8 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         demos.clone(),
         out.join("eval"),
     );
-    eval.instructions = vec![SOFT.to_owned(), STRONG.to_owned()];
+    eval.task = cfg.task.name().to_owned();
+    eval.instructions = vec![soft.to_owned(), strong.to_owned()];
     eval.trials = cfg.trials;
     eval.seed = cfg.seed;
     eval.max_duration_s = cfg.max_duration_s;
@@ -421,7 +460,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             clock.keep(&mut notes, n);
             None
         }
-        Some(dash) => match pick_trial(&report) {
+        Some(dash) => match pick_trial(&report, strong) {
             None => {
                 notes.push("no replay.rrd: no trial recording to replay".into());
                 None
@@ -481,8 +520,9 @@ fn collect_paired(
     let found = evaluate::read_folder(folder).unwrap_or_default();
     // Recordings of another configuration (other seeds or --demos) would silently join the
     // training data: the folder is the demo's own, so they go.
+    let instructions = cfg.task.instructions();
     let wanted = |r: &evaluate::EpisodeRecord| {
-        [SOFT, STRONG].contains(&r.instruction.as_str())
+        instructions.contains(&r.instruction.as_str())
             && seeds.contains(&r.seed)
             && r.mode == "teleop"
     };
@@ -509,7 +549,7 @@ fn collect_paired(
     }
     let existing: Vec<evaluate::EpisodeRecord> =
         found.records.into_iter().filter(|r| wanted(r)).collect();
-    for instruction in [SOFT, STRONG] {
+    for instruction in instructions {
         let have = seeds
             .clone()
             .filter(|s| {
@@ -528,7 +568,7 @@ fn collect_paired(
         }
         let mut cmd = Command::new(edge);
         cmd.arg("collect")
-            .args(["--task", "cup-stacking"])
+            .args(["--task", cfg.task.name()])
             .args(["--instruction", instruction])
             .args(["--episodes", &n.to_string()])
             .args(["--seed", &seeds.start.to_string()])
@@ -561,7 +601,7 @@ fn fingerprint(dir: &Path) -> String {
 
 /// The trial to replay: of the last Bi-LAT model (the last non-`none` one), a successful
 /// trial of the strong instruction if there is one, else any successful trial, else its first.
-fn pick_trial(report: &Report) -> Option<PathBuf> {
+fn pick_trial(report: &Report, strong: &str) -> Option<PathBuf> {
     let model = report
         .models
         .iter()
@@ -575,8 +615,42 @@ fn pick_trial(report: &Report) -> Option<PathBuf> {
         .collect();
     records
         .iter()
-        .find(|r| r.stages.success && r.instruction == STRONG)
+        .find(|r| r.stages.success && r.instruction == strong)
         .or_else(|| records.iter().find(|r| r.stages.success))
         .map(|r| r.path.clone())
         .or_else(|| model.run_files.first().cloned())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::ValueEnum;
+
+    #[test]
+    fn each_task_has_its_own_soft_and_strong_instruction() {
+        assert_eq!(DemoTask::default(), DemoTask::CupStacking);
+        let tasks = DemoTask::value_variants();
+        for t in tasks {
+            // The clap value is the name `bilat-edge --task` takes.
+            let v = t.to_possible_value().expect("a clap value");
+            assert_eq!(v.get_name(), t.name());
+            let [soft, strong] = t.instructions();
+            assert!(soft.starts_with("softly "), "{soft}");
+            assert!(strong.starts_with("strongly "), "{strong}");
+            assert_eq!(
+                soft.strip_prefix("softly "),
+                strong.strip_prefix("strongly ")
+            );
+        }
+        let all: Vec<&str> = tasks.iter().flat_map(|t| t.instructions()).collect();
+        let mut unique = all.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), all.len(), "{all:?}");
+        assert_eq!(DemoTask::SpongeTwisting.name(), "sponge-twisting");
+        assert_eq!(
+            DemoTask::SpongeTwisting.instructions(),
+            ["softly twist the sponge", "strongly twist the sponge"]
+        );
+    }
 }

@@ -68,12 +68,13 @@ impl EncoderArgs {
 #[derive(Subcommand, Debug)]
 enum Command {
     // --- closed-loop evaluation and the demo (cli_eval.rs) ---
-    /// Closed-loop evaluation (the paper's Table I): for each model, `serve` + one `bilat-edge
+    /// Closed-loop evaluation (the paper's Tables I and II): for each model, `serve` + one `bilat-edge
     /// run` per instruction on a private loopback endpoint, N trials with fresh seeds; success
     /// by stage, grasp-force accuracy against the demonstrations, histogram PNGs, report.json.
     Evaluate(cli_eval::EvaluateArgs),
     /// The whole pipeline in one command: collect soft and strong demonstrations, train Bi-ACT
-    /// and Bi-LAT, evaluate in closed loop, print Table I, save a Rerun recording of a trial.
+    /// and Bi-LAT, evaluate in closed loop, print Table I (cup stacking) or, with `--task
+    /// sponge-twisting`, Table II (bimanual sponge twisting), save a Rerun recording of a trial.
     Demo(cli_eval::DemoArgs),
     // --- end of closed-loop evaluation and the demo ---
     /// Train a policy from recordings (folders of .mcap or files).
