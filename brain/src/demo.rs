@@ -205,7 +205,9 @@ fn build_siblings_if_missing(clock: &Clock, stop: &AtomicBool) -> Result<(), Bra
         .and_then(Path::file_name)
         .map(|p| p.to_string_lossy().into_owned());
     let mut cmd = Command::new(cargo);
-    cmd.args(["build", "-p", "bilat-edge", "-p", "bilat-dashboards"]);
+    // All the workspace's binaries, as `cargo build` at the root: `-p` would resolve another
+    // feature set and rebuild the heavy dependencies.
+    cmd.args(["build", "--workspace", "--bins"]);
     match profile.as_deref() {
         Some("release") => {
             cmd.arg("--release");
@@ -439,7 +441,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         demos.clone(),
         out.join("eval"),
     );
-    eval.task = cfg.task.name().to_owned();
+    cfg.task.name().clone_into(&mut eval.task);
     eval.instructions = vec![soft.to_owned(), strong.to_owned()];
     eval.trials = cfg.trials;
     eval.seed = cfg.seed;

@@ -1,12 +1,13 @@
 //! Evaluation metrics of DESIGN.md §9 (the paper's Table I): task success by stage and *force
 //! accuracy* from grasp-phase gripper samples.
 //!
-//! Samples: the follower's first gripper joint (Joint5 on the OpenManipulator-X), angle θ
-//! \[rad\] and torque τ \[N·m\], of every 1 kHz `/follower/joint_state` message whose stamp lies
-//! inside the grasp window `[grasp_start_s, grasp_end_s]` of the episode's final
-//! `EpisodeMeta` — the same definition as `bilat-dash histograms` (`dashboards::figures`). The
-//! window is what `sim::stages` detected (grip settled → first loss of grip, or the episode's
-//! end when the grip was never released); an episode without a grasp contributes no samples.
+//! Samples: every gripper joint of the follower (Joint5 on the OpenManipulator-X; both
+//! `<arm>_joint7` on ALPHA-α, pooled), angle θ \[rad\] and torque τ \[N·m\], of every 1 kHz
+//! `/follower/joint_state` message whose stamp lies inside the grasp window `[grasp_start_s,
+//! grasp_end_s]` of the episode's final `EpisodeMeta` — the same definition as `bilat-dash
+//! histograms` (`dashboards::figures`). The window is what `sim::stages` detected (grip settled
+//! → first loss of grip, or the episode's end when the grip was never released); an episode
+//! without a grasp contributes no samples.
 //!
 //! Per instruction, against that instruction's *training* samples (the demonstrations):
 //!
@@ -490,7 +491,8 @@ pub struct EpisodeRecord {
     pub stages: TrialStages,
     /// Whether it had a grasp window.
     pub grasped: bool,
-    /// `(angle, torque)` of the follower's first gripper joint inside the grasp window.
+    /// `(angle, torque)` of the follower's gripper joints (all of them, pooled) inside the
+    /// grasp window.
     pub grasp: Vec<(f64, f64)>,
 }
 

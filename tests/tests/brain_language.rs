@@ -43,7 +43,7 @@ fn a_policy_with_a_pretrained_encoder_grips_by_the_instruction() {
     let data = dir.join("data");
     // Paired: the same two cup layouts for both instructions, so only the words differ.
     for instruction in [soft, strong] {
-        let o = Command::new(bin("bilat-edge", "bilat-edge"))
+        let o = Command::new(bin("bilat-edge"))
             .args(["collect", "--instruction", instruction])
             .args(["--episodes", "2", "--seed", "1", "--no-zenoh", "--out"])
             .arg(&data)
@@ -52,7 +52,7 @@ fn a_policy_with_a_pretrained_encoder_grips_by_the_instruction() {
         assert!(o.status.success(), "{}", text(&o));
     }
     let model = dir.join("model");
-    let o = Command::new(bin("bilat-brain", "bilat-brain"))
+    let o = Command::new(bin("bilat-brain"))
         .args(["train", "--encoder", "bert", "--encoder-dir"])
         .arg(&minilm)
         .arg("--data")
@@ -64,7 +64,7 @@ fn a_policy_with_a_pretrained_encoder_grips_by_the_instruction() {
         .output()
         .expect("bilat-brain train");
     assert!(o.status.success(), "{}", text(&o));
-    let o = Command::new(bin("bilat-brain", "bilat-brain"))
+    let o = Command::new(bin("bilat-brain"))
         .args(["eval-offline", "--encoder-dir"])
         .arg(&minilm)
         .arg("--model")

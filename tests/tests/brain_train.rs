@@ -10,7 +10,7 @@ mod common;
 use common::{bin, text, tmp};
 
 fn brain(args: &[&str]) -> Output {
-    Command::new(bin("bilat-brain", "bilat-brain"))
+    Command::new(bin("bilat-brain"))
         .args(args)
         .output()
         .expect("bilat-brain")

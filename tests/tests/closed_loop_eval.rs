@@ -6,92 +6,25 @@
 //! Policy quality is not asserted here.
 #![allow(missing_docs)]
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::PathBuf;
 
 use serde_json::Value;
 
 mod common;
+use common::eval::{
+    assert_no_children, check_model, mcaps, null_or_in, rescore_demos, run, s, train_briefly,
+};
 use common::{bin, text, tmp};
 
 const SOFT: &str = "softly grasp the cup";
 const STRONG: &str = "strongly grasp the cup";
 
-fn run(exe: &Path, args: &[&str]) -> Output {
-    Command::new(exe).args(args).output().expect("spawn")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
-fn mcaps(dir: &Path) -> Vec<PathBuf> {
-    std::fs::read_dir(dir)
-        .map(|d| {
-            d.filter_map(Result::ok)
-                .map(|e| e.path())
-                .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-/// `None` (JSON null) or a number in `[lo, hi]`.
-fn null_or_in(v: &Value, lo: f64, hi: f64, what: &str) {
-    if v.is_null() {
-        return;
-    }
-    let x = v
-        .as_f64()
-        .unwrap_or_else(|| panic!("{what}: {v} is not a number"));
-    assert!((lo..=hi).contains(&x), "{what} = {x} outside [{lo}, {hi}]");
-}
-
-/// Structure and ranges of one model's entry.
-fn check_model(m: &Value, trials: u64) {
-    assert_eq!(m["label"], "hashed", "{m}");
-    let grade = m["grade"].as_str().expect("grade");
-    assert!(["○", "△", "×"].contains(&grade), "grade {grade}");
-    assert!(m["ordered"].is_boolean());
-    let rows = m["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 2);
-    let names: Vec<&str> = rows
-        .iter()
-        .map(|r| r["instruction"].as_str().expect("instruction"))
-        .collect();
-    assert_eq!(names, vec![SOFT, STRONG]);
-    for r in rows {
-        assert_eq!(r["trials"], trials);
-        let stages: Vec<&str> = r["stages"]
-            .as_array()
-            .expect("stages")
-            .iter()
-            .map(|st| {
-                assert_eq!(st["n"], trials, "{st}");
-                assert!(st["k"].as_u64().expect("k") <= trials, "{st}");
-                st["stage"].as_str().expect("stage")
-            })
-            .collect();
-        assert_eq!(stages, vec!["pick", "move", "place"]);
-        assert_eq!(r["success"]["n"], trials);
-        for q in ["angle", "torque"] {
-            null_or_in(&r["in_band"][q], 0.0, 1.0, "in-band");
-            null_or_in(&r["w1"][q], 0.0, f64::INFINITY, "W1");
-            null_or_in(&r["w1_normalised"][q], 0.0, f64::INFINITY, "normalised W1");
-            // Numbers exactly when the runs have grasp samples.
-            assert_eq!(
-                r["in_band"][q].is_null(),
-                r["samples"] == 0,
-                "in-band present iff samples: {r}"
-            );
-        }
-    }
-}
+const STAGES: [&str; 3] = ["pick", "move", "place"];
 
 #[test]
 fn evaluate_runs_trials_scores_them_and_writes_the_report() {
-    let brain = bin("bilat-brain", "bilat-brain");
-    let _dash = bin("bilat-dashboards", "bilat-dash"); // evaluate finds it next to bilat-brain
+    let brain = bin("bilat-brain");
+    let _dash = bin("bilat-dash"); // evaluate finds it next to bilat-brain
     let dir = tmp("closed-loop-eval");
     let demos = dir.join("demos");
     let mut demo_ok = 0;
@@ -102,25 +35,7 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
         }
     }
     let model = dir.join("model");
-    let o = run(
-        &brain,
-        &[
-            "train",
-            "--data",
-            s(&demos),
-            "--encoder",
-            "hashed",
-            "--out",
-            s(&model),
-            "--steps",
-            "3",
-            "--eval-every",
-            "3",
-            "--checkpoint-every",
-            "3",
-        ],
-    );
-    assert!(o.status.success(), "{}", text(&o));
+    train_briefly(&brain, &demos, &model);
 
     // Closed loop: 1 trial per instruction, short trials.
     let out = dir.join("eval");
@@ -179,7 +94,7 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
     }
     let models = report["models"].as_array().expect("models");
     assert_eq!(models.len(), 1);
-    check_model(&models[0], 1);
+    check_model(&models[0], 1, &[SOFT, STRONG], &STAGES);
     let runs = mcaps(&out.join("hashed").join("runs"));
     assert_eq!(runs.len(), 2, "one run MCAP per trial: {runs:?}\n{log}");
     assert!(runs.iter().all(|p| {
@@ -203,54 +118,20 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
         let bytes = std::fs::read(&p).expect("PNG exists");
         assert!(bytes.starts_with(b"\x89PNG"), "{} is a PNG", p.display());
     }
-    // Children are gone: no serve or edge left on the run's robot ids.
-    let ps = Command::new("ps")
-        .args(["-eo", "args"])
-        .output()
-        .expect("ps");
-    let ps = String::from_utf8_lossy(&ps.stdout);
-    assert!(
-        !ps.lines().any(|l| l.contains(s(&out.join("hashed")))
-            || (l.contains(" serve ") && l.contains(s(&model)))),
-        "a child outlived evaluate:\n{ps}"
-    );
+    assert_no_children(&out, &model);
 
     // Known answers: the demonstrations scored as runs match their own training distribution.
     let out2 = dir.join("rescore");
-    let runs2 = out2.join("hashed").join("runs");
-    std::fs::create_dir_all(&runs2).expect("mkdir");
-    for f in mcaps(&demos) {
-        std::fs::copy(&f, runs2.join(f.file_name().expect("name"))).expect("copy");
-    }
-    let o = run(
+    let r = rescore_demos(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--out",
-            s(&out2),
-            "--rescore",
-            "--json",
-        ],
+        &model,
+        &demos,
+        &out2,
+        "cup-stacking",
+        &[SOFT, STRONG],
+        &STAGES,
     );
-    assert!(o.status.success(), "{}", text(&o));
-    let r: Value = serde_json::from_slice(&o.stdout).expect("json");
     let m = &r["models"][0];
-    check_model(m, 1);
-    assert_eq!(m["grade"], "○", "{m}");
-    assert_eq!(m["ordered"], true);
-    for row in m["rows"].as_array().expect("rows") {
-        for q in ["angle", "torque"] {
-            assert_eq!(row["w1"][q], 0.0, "{row}");
-            assert_eq!(row["w1_normalised"][q], 0.0, "{row}");
-            let band = row["in_band"][q].as_f64().expect("in band");
-            // The 5th–95th band holds ~90 % of its own samples (more with ties).
-            assert!((0.85..=1.0).contains(&band), "{q} in band {band}");
-        }
-    }
     if demo_ok == 2 {
         for row in m["rows"].as_array().expect("rows") {
             assert_eq!(row["success"]["k"], 1, "{row}");

@@ -38,7 +38,7 @@ fn replaying_a_demonstration_through_the_closed_loop_stacks_the_cup() {
 
     let out = tmp("replay-run");
     let duration = (leader.len() as f64 / 1000.0 + 1.0).to_string();
-    let child = Command::new(bin("bilat-edge", "bilat-edge"))
+    let child = Command::new(bin("bilat-edge"))
         .args([
             "run",
             "--instruction",

@@ -44,7 +44,7 @@ fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() 
     let brain = ReplayBrain::start(24_000, robot);
     let out = tmp("sponge-replay-run");
     let duration = (leader.len() as f64 / 1000.0 + 1.0).to_string();
-    let child = Command::new(bin("bilat-edge", "bilat-edge"))
+    let child = Command::new(bin("bilat-edge"))
         .args([
             "run",
             "--task",

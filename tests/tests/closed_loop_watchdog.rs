@@ -80,7 +80,7 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
     );
 
     let out = tmp("watchdog");
-    let child = Command::new(bin("bilat-edge", "bilat-edge"))
+    let child = Command::new(bin("bilat-edge"))
         .args([
             "run",
             "--instruction",
@@ -270,7 +270,7 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
     // The dashboards show the chunks and the watchdog of an autonomous run: replay it and
     // count the rows.
     let rrd = out.join("run.rrd");
-    let o = Command::new(bin("bilat-dashboards", "bilat-dash"))
+    let o = Command::new(bin("bilat-dash"))
         .arg("replay")
         .arg(&file)
         .arg("--save")
@@ -278,7 +278,7 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
         .output()
         .expect("bilat-dash replay");
     assert!(o.status.success(), "{}", text(&o));
-    let o = Command::new(bin("bilat-dashboards", "bilat-dash"))
+    let o = Command::new(bin("bilat-dash"))
         .args(["summary", "--json"])
         .arg(&rrd)
         .output()

@@ -17,11 +17,7 @@ use bilat_schemas::cdr::decode;
 use bilat_schemas::msg::{EpisodeMeta, JointState};
 
 mod common;
-use common::{listening_session, text, tmp};
-
-fn bin(name: &str) -> PathBuf {
-    common::bin("bilat-edge", name)
-}
+use common::{bin, listening_session, text, tmp};
 
 fn run(args: &[&str]) -> Output {
     Command::new(bin("bilat-edge"))

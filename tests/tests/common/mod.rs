@@ -4,15 +4,19 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+pub mod eval;
 pub mod replay;
 
 /// A release binary of the workspace, built if missing or stale (integration tests of another
-/// package do not build it).
-pub fn bin(package: &str, name: &str) -> PathBuf {
+/// package do not build it). Builds every binary of the workspace at once, as `cargo build
+/// --release` at the root does: one feature set for all of them, so that after that build this
+/// is a no-op (`-p <package>` would resolve each package's own features and rebuild zenoh,
+/// rerun and candle once per package).
+pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test exe");
     let dir = exe.parent().and_then(Path::parent).expect("target/release");
     let status = Command::new(env!("CARGO"))
-        .args(["build", "--release", "-q", "-p", package, "--bin", name])
+        .args(["build", "--release", "-q", "--workspace", "--bins"])
         .status()
         .expect("cargo build");
     assert!(status.success(), "building {name}");
@@ -22,7 +26,7 @@ pub fn bin(package: &str, name: &str) -> PathBuf {
 /// `bilat-edge collect --task <task> --instruction <instruction> --episodes <episodes> --seed
 /// <seed> --no-zenoh --out <out>`, asserted to succeed; its output.
 pub fn collect(task: &str, instruction: &str, episodes: u32, seed: u64, out: &Path) -> Output {
-    let o = Command::new(bin("bilat-edge", "bilat-edge"))
+    let o = Command::new(bin("bilat-edge"))
         .args(["collect", "--task", task, "--instruction", instruction])
         .args([
             "--episodes",

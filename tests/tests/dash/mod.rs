@@ -14,15 +14,13 @@ use crate::common::{self, text};
 /// `bilat-dash`, built once per test binary.
 pub fn dash() -> PathBuf {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| common::bin("bilat-dashboards", "bilat-dash"))
-        .clone()
+    BIN.get_or_init(|| common::bin("bilat-dash")).clone()
 }
 
 /// `bilat-edge`, built once per test binary.
 pub fn edge() -> PathBuf {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| common::bin("bilat-edge", "bilat-edge"))
-        .clone()
+    BIN.get_or_init(|| common::bin("bilat-edge")).clone()
 }
 
 pub fn run_dash(args: &[&str]) -> Output {
