@@ -13,9 +13,9 @@ use bilat_brain::text::EncoderKind;
 /// `bilat-brain evaluate`.
 #[derive(clap::Args, Debug)]
 pub struct EvaluateArgs {
-    /// Task run by `bilat-edge run`.
-    #[arg(long, default_value = "cup-stacking", value_parser = ["cup-stacking", "sponge-twisting"])]
-    task: String,
+    /// Task run by `bilat-edge run` (default: the task the training data was recorded for).
+    #[arg(long, value_parser = ["cup-stacking", "sponge-twisting"])]
+    task: Option<String>,
     /// Checkpoint folders, comma-separated (each labelled by its encoder).
     #[arg(
         long,
@@ -123,7 +123,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
         _ => a.models,
     };
     let mut cfg = EvalConfig::new(models, a.train_data, a.out);
-    cfg.task = a.task;
+    cfg.task = a.task.unwrap_or_default();
     cfg.instructions = a
         .instructions
         .into_iter()

@@ -44,7 +44,8 @@ const EDGE_WAIT_BRAIN_S: f64 = 120.0;
 /// What to evaluate and how.
 #[derive(Debug, Clone)]
 pub struct EvalConfig {
-    /// Task of `bilat-edge run --task`. Default `cup-stacking`.
+    /// Task of `bilat-edge run --task`; empty (the default) = the task the training data was
+    /// recorded for.
     pub task: String,
     /// Checkpoint folders.
     pub models: Vec<PathBuf>,
@@ -70,7 +71,7 @@ impl EvalConfig {
     /// Defaults for these models, demonstrations and output folder.
     pub fn new(models: Vec<PathBuf>, train_data: PathBuf, out: PathBuf) -> Self {
         Self {
-            task: "cup-stacking".into(),
+            task: String::new(),
             models,
             train_data,
             instructions: Vec::new(),
@@ -312,6 +313,10 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
                 .join("; ")
         )));
     }
+    let cfg = &EvalConfig {
+        task: resolve_task(&cfg.task, &cfg.train_data, &train_records)?,
+        ..cfg.clone()
+    };
     let by_instruction = evaluate::samples_by_instruction(&train_records);
     let instructions: Vec<String> = if cfg.instructions.is_empty() {
         by_instruction.keys().cloned().collect()
@@ -577,6 +582,35 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
 }
 
 /// Removes the `*.mcap` of an earlier evaluation from a runs folder of ours.
+/// The task to run: `requested`, or when empty the one task of the training recordings; an
+/// error when they were recorded for another task (a model of one robot cannot drive the
+/// other) or for several.
+fn resolve_task(
+    requested: &str,
+    train_data: &Path,
+    records: &[evaluate::EpisodeRecord],
+) -> Result<String, BrainError> {
+    let mut tasks: Vec<&str> = records.iter().map(|r| r.task.as_str()).collect();
+    tasks.sort_unstable();
+    tasks.dedup();
+    match (requested, tasks.as_slice()) {
+        ("", [one]) => Ok((*one).to_owned()),
+        ("", _) => Err(BrainError::Config(format!(
+            "the training data {} holds recordings of several tasks ({}): pass --task",
+            train_data.display(),
+            tasks.join(", ")
+        ))),
+        (want, [one]) if want == *one => Ok(want.to_owned()),
+        (want, _) => Err(BrainError::Config(format!(
+            "--task {want}, but the training data {} was recorded for {}: pass --task {} (or \
+             the demonstrations of {want})",
+            train_data.display(),
+            tasks.join(", "),
+            tasks.first().copied().unwrap_or("?")
+        ))),
+    }
+}
+
 fn clear_runs(dir: &Path) -> Result<(), BrainError> {
     let entries = std::fs::read_dir(dir).map_err(|error| BrainError::Io {
         path: dir.to_owned(),
@@ -1052,6 +1086,46 @@ impl std::fmt::Display for Report {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_task_comes_from_the_training_data_and_must_match_it() {
+        let record = |task: &str| evaluate::EpisodeRecord {
+            path: PathBuf::from(format!("{task}.mcap")),
+            task: task.to_owned(),
+            instruction: "softly twist the sponge".into(),
+            mode: "teleop".into(),
+            seed: 0,
+            stages: evaluate::TrialStages {
+                names: vec!["grab".into()],
+                reached: vec![true],
+                success: true,
+            },
+            grasped: true,
+            grasp: Vec::new(),
+        };
+        let data = Path::new("data/sponge");
+        let sponge = [record("sponge-twisting"), record("sponge-twisting")];
+        assert_eq!(
+            resolve_task("", data, &sponge).expect("inferred"),
+            "sponge-twisting"
+        );
+        assert_eq!(
+            resolve_task("sponge-twisting", data, &sponge).expect("matches"),
+            "sponge-twisting"
+        );
+        let e = resolve_task("cup-stacking", data, &sponge)
+            .expect_err("another robot")
+            .to_string();
+        assert!(
+            e.contains("data/sponge") && e.contains("--task sponge-twisting"),
+            "{e}"
+        );
+        let mixed = [record("sponge-twisting"), record("cup-stacking")];
+        let e = resolve_task("", data, &mixed)
+            .expect_err("mixed")
+            .to_string();
+        assert!(e.contains("several tasks"), "{e}");
+    }
 
     #[test]
     fn labels_come_from_the_encoder_identity() {

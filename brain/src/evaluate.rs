@@ -481,6 +481,8 @@ pub fn score_model(train: &BTreeMap<String, Samples>, runs: &[InstructionRuns]) 
 pub struct EpisodeRecord {
     /// The file.
     pub path: PathBuf,
+    /// Its task (`cup-stacking`, `sponge-twisting`).
+    pub task: String,
     /// Its instruction.
     pub instruction: String,
     /// "teleop" or "autonomous".
@@ -508,6 +510,7 @@ pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
     let grasped = meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite();
     Ok(EpisodeRecord {
         path: path.to_owned(),
+        task: meta.task,
         instruction: meta.instruction,
         mode: meta.mode,
         seed: meta.seed,

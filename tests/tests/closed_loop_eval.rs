@@ -6,13 +6,12 @@
 //! Policy quality is not asserted here.
 #![allow(missing_docs)]
 
-use std::path::PathBuf;
-
-use serde_json::Value;
+use std::path::{Path, PathBuf};
 
 mod common;
 use common::eval::{
-    assert_no_children, check_model, mcaps, null_or_in, rescore_demos, run, s, train_briefly,
+    assert_no_children, check_model, evaluate, evaluate_one_trial_each, mcaps, null_or_in,
+    rescore_demos, train_briefly,
 };
 use common::{bin, text, tmp};
 
@@ -39,34 +38,8 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
 
     // Closed loop: 1 trial per instruction, short trials.
     let out = dir.join("eval");
-    let o = run(
-        &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--trials",
-            "1",
-            "--seed",
-            "500",
-            "--max-duration-s",
-            "4",
-            "--out",
-            s(&out),
-            "--json",
-        ],
-    );
-    let log = text(&o);
-    assert!(o.status.success(), "{log}");
-    let report: Value = serde_json::from_slice(&o.stdout).expect("--json prints the report");
-    let on_disk: Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("report.json")).expect("report.json"),
-    )
-    .expect("report.json is JSON");
-    assert_eq!(report, on_disk);
-    assert_eq!(report["trials"], 1);
+    let (report, log) =
+        evaluate_one_trial_each(&brain, "cup-stacking", &model, &demos, &out, 500, 4.0);
     assert_eq!(report["rescored"], false);
     assert_eq!(report["seeds"][SOFT], serde_json::json!([500]));
     assert_eq!(report["seeds"][STRONG], serde_json::json!([501]));
@@ -138,18 +111,13 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
         }
     }
     // The table form names the grade and the stages.
-    let o = run(
+    let o = evaluate(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--out",
-            s(&out2),
-            "--rescore",
-        ],
+        "cup-stacking",
+        &model,
+        &demos,
+        &out2,
+        &["--rescore"],
     );
     let t = text(&o);
     assert!(o.status.success(), "{t}");
@@ -159,64 +127,44 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
     );
 
     // Errors name what is wrong.
-    let o = run(
+    let o = evaluate(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            "/nonexistent/model",
-            "--train-data",
-            s(&demos),
-            "--out",
-            s(&out2),
-        ],
+        "cup-stacking",
+        Path::new("/nonexistent/model"),
+        &demos,
+        &out2,
+        &[],
     );
     assert!(!o.status.success());
     assert!(text(&o).contains("/nonexistent/model"), "{}", text(&o));
-    let o = run(
+    let o = evaluate(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            "/nonexistent/demos",
-            "--out",
-            s(&out2),
-        ],
+        "cup-stacking",
+        &model,
+        Path::new("/nonexistent/demos"),
+        &out2,
+        &[],
     );
     assert!(!o.status.success());
     assert!(text(&o).contains("/nonexistent/demos"), "{}", text(&o));
     // Seed 1 was a demonstration's.
-    let o = run(
+    let o = evaluate(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--seed",
-            "1",
-            "--out",
-            s(&out2),
-        ],
+        "cup-stacking",
+        &model,
+        &demos,
+        &out2,
+        &["--seed", "1"],
     );
     assert!(!o.status.success());
     assert!(text(&o).contains("--seed"), "{}", text(&o));
-    let o = run(
+    let o = evaluate(
         &brain,
-        &[
-            "evaluate",
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--instructions",
-            "gently pet the cup",
-            "--out",
-            s(&out2),
-        ],
+        "cup-stacking",
+        &model,
+        &demos,
+        &out2,
+        &["--instructions", "gently pet the cup"],
     );
     assert!(!o.status.success());
     assert!(text(&o).contains("gently pet the cup"), "{}", text(&o));

@@ -13,7 +13,10 @@ use bilat_schemas::msg::JointState;
 use serde_json::Value;
 
 mod common;
-use common::eval::{assert_no_children, check_model, mcaps, rescore_demos, run, s, train_briefly};
+use common::eval::{
+    assert_no_children, check_model, evaluate, evaluate_one_trial_each, mcaps, rescore_demos,
+    train_briefly,
+};
 use common::replay::topic;
 use common::{bin, text, tmp};
 
@@ -61,32 +64,7 @@ fn evaluate_runs_the_bimanual_robot_and_scores_both_grippers() {
     );
 
     let out = dir.join("eval");
-    let o = run(
-        &brain,
-        &[
-            "evaluate",
-            "--task",
-            TASK,
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--trials",
-            "1",
-            "--seed",
-            "700",
-            "--max-duration-s",
-            "3",
-            "--out",
-            s(&out),
-            "--json",
-        ],
-    );
-    let log = text(&o);
-    assert!(o.status.success(), "{log}");
-    let report: Value = serde_json::from_slice(&o.stdout).expect("--json prints the report");
-    assert_eq!(report["task"], TASK);
-    assert_eq!(report["trials"], 1);
+    let (report, log) = evaluate_one_trial_each(&brain, TASK, &model, &demos, &out, 700, 3.0);
     assert_eq!(report["training_order"], serde_json::json!([SOFT, STRONG]));
     let train_samples: u64 = report["train"]
         .as_array()
@@ -123,26 +101,16 @@ fn evaluate_runs_the_bimanual_robot_and_scores_both_grippers() {
         &[SOFT, STRONG],
         &STAGES,
     );
-    let o = run(
-        &brain,
-        &[
-            "evaluate",
-            "--task",
-            TASK,
-            "--models",
-            s(&model),
-            "--train-data",
-            s(&demos),
-            "--out",
-            s(&out2),
-            "--rescore",
-        ],
-    );
+    let o = evaluate(&brain, TASK, &model, &demos, &out2, &["--rescore"]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(
         t.contains("Table II") && t.contains("twist") && t.contains('○') && t.contains(STRONG),
         "{t}"
     );
+    // The other robot's task is refused, naming the data's.
+    let o = evaluate(&brain, "cup-stacking", &model, &demos, &out2, &[]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--task sponge-twisting"), "{}", text(&o));
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -13,6 +13,72 @@ pub fn run(exe: &Path, args: &[&str]) -> Output {
     Command::new(exe).args(args).output().expect("spawn")
 }
 
+/// `bilat-brain evaluate --task <task> --models <model> --train-data <demos> --out <out>`
+/// followed by `extra`.
+pub fn evaluate(
+    brain: &Path,
+    task: &str,
+    model: &Path,
+    demos: &Path,
+    out: &Path,
+    extra: &[&str],
+) -> Output {
+    let mut args = vec![
+        "evaluate",
+        "--task",
+        task,
+        "--models",
+        s(model),
+        "--train-data",
+        s(demos),
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    run(brain, &args)
+}
+
+/// One short trial per instruction in closed loop (`evaluate --trials 1 --json`), asserted to
+/// succeed and to write the report it prints; the report and the log.
+pub fn evaluate_one_trial_each(
+    brain: &Path,
+    task: &str,
+    model: &Path,
+    demos: &Path,
+    out: &Path,
+    seed: u64,
+    max_duration_s: f64,
+) -> (Value, String) {
+    let (seed, max_s) = (seed.to_string(), max_duration_s.to_string());
+    let o = evaluate(
+        brain,
+        task,
+        model,
+        demos,
+        out,
+        &[
+            "--trials",
+            "1",
+            "--seed",
+            &seed,
+            "--max-duration-s",
+            &max_s,
+            "--json",
+        ],
+    );
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    let report: Value = serde_json::from_slice(&o.stdout).expect("--json prints the report");
+    let on_disk: Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("report.json")).expect("report.json"),
+    )
+    .expect("report.json is JSON");
+    assert_eq!(report, on_disk);
+    assert_eq!(report["task"], task);
+    assert_eq!(report["trials"], 1);
+    (report, log)
+}
+
 /// A path as an argument.
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
@@ -122,22 +188,7 @@ pub fn rescore_demos(
     for f in mcaps(demos) {
         std::fs::copy(&f, runs.join(f.file_name().expect("name"))).expect("copy");
     }
-    let o = run(
-        brain,
-        &[
-            "evaluate",
-            "--task",
-            task,
-            "--models",
-            s(model),
-            "--train-data",
-            s(demos),
-            "--out",
-            s(out),
-            "--rescore",
-            "--json",
-        ],
-    );
+    let o = evaluate(brain, task, model, demos, out, &["--rescore", "--json"]);
     assert!(o.status.success(), "{}", text(&o));
     let r: Value = serde_json::from_slice(&o.stdout).expect("json");
     let m = &r["models"][0];
