@@ -14,8 +14,8 @@ use bilat_brain::text::EncoderKind;
 #[derive(clap::Args, Debug)]
 pub struct EvaluateArgs {
     /// Task run by `bilat-edge run` (default: the task the training data was recorded for).
-    #[arg(long, value_parser = ["cup-stacking", "sponge-twisting"])]
-    task: Option<String>,
+    #[arg(long, value_enum)]
+    task: Option<demo::DemoTask>,
     /// Checkpoint folders, comma-separated (each labelled by its encoder).
     #[arg(
         long,
@@ -123,7 +123,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
         _ => a.models,
     };
     let mut cfg = EvalConfig::new(models, a.train_data, a.out);
-    cfg.task = a.task.unwrap_or_default();
+    cfg.task = a.task.map(|t| t.name().to_owned()).unwrap_or_default();
     cfg.instructions = a
         .instructions
         .into_iter()
@@ -151,12 +151,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
 
 /// `bilat-brain demo`.
 pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
-    let out = a.out.unwrap_or_else(|| {
-        PathBuf::from(match a.task {
-            demo::DemoTask::CupStacking => "demo-out",
-            demo::DemoTask::SpongeTwisting => "demo-out-sponge",
-        })
-    });
+    let out = a.out.unwrap_or_else(|| PathBuf::from(a.task.default_out()));
     let cfg = DemoConfig {
         task: a.task,
         out,

@@ -581,7 +581,6 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
     Ok(report)
 }
 
-/// Removes the `*.mcap` of an earlier evaluation from a runs folder of ours.
 /// The task to run: `requested`, or when empty the one task of the training recordings; an
 /// error when they were recorded for another task (a model of one robot cannot drive the
 /// other) or for several.
@@ -611,6 +610,7 @@ fn resolve_task(
     }
 }
 
+/// Removes the `*.mcap` of an earlier evaluation from a runs folder of ours.
 fn clear_runs(dir: &Path) -> Result<(), BrainError> {
     let entries = std::fs::read_dir(dir).map_err(|error| BrainError::Io {
         path: dir.to_owned(),
@@ -923,11 +923,8 @@ impl std::fmt::Display for Report {
                 _ => format!("{i:?} –"),
             })
             .collect();
-        let table = if self.task == "sponge-twisting" {
-            "Table II"
-        } else {
-            "Table I"
-        };
+        let table = crate::demo::DemoTask::from_name(&self.task)
+            .map_or("Table I", crate::demo::DemoTask::table);
         writeln!(
             f,
             "{table} — {}: {} trial(s) per instruction and encoder{}",

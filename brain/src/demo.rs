@@ -60,6 +60,30 @@ impl DemoTask {
         }
     }
 
+    /// The task named `name` (`bilat-edge --task`), if it is one of these.
+    pub fn from_name(name: &str) -> Option<Self> {
+        <Self as clap::ValueEnum>::value_variants()
+            .iter()
+            .copied()
+            .find(|t| t.name() == name)
+    }
+
+    /// The paper's table of its results.
+    pub fn table(self) -> &'static str {
+        match self {
+            DemoTask::CupStacking => "Table I",
+            DemoTask::SpongeTwisting => "Table II",
+        }
+    }
+
+    /// The demo's default output folder.
+    pub fn default_out(self) -> &'static str {
+        match self {
+            DemoTask::CupStacking => "demo-out",
+            DemoTask::SpongeTwisting => "demo-out-sponge",
+        }
+    }
+
     /// The soft and the strong instruction.
     pub fn instructions(self) -> [&'static str; 2] {
         match self {
@@ -102,7 +126,7 @@ impl Default for DemoConfig {
     fn default() -> Self {
         Self {
             task: DemoTask::default(),
-            out: PathBuf::from("demo-out"),
+            out: PathBuf::from(DemoTask::default().default_out()),
             demos: DEMO_EPISODES,
             demo_seed: 0,
             train_steps: DEMO_TRAIN_STEPS,
@@ -650,6 +674,11 @@ mod tests {
         unique.dedup();
         assert_eq!(unique.len(), all.len(), "{all:?}");
         assert_eq!(DemoTask::SpongeTwisting.name(), "sponge-twisting");
+        for t in tasks {
+            assert_eq!(DemoTask::from_name(t.name()), Some(*t));
+        }
+        assert_eq!(DemoTask::from_name("juggling"), None);
+        assert_eq!(DemoTask::SpongeTwisting.table(), "Table II");
         assert_eq!(
             DemoTask::SpongeTwisting.instructions(),
             ["softly twist the sponge", "strongly twist the sponge"]

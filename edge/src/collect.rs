@@ -444,8 +444,9 @@ where
     })
 }
 
-/// Starts an episode's recording: its [`start_meta`] and its instruction, both at t = 0, to
-/// the tap. Returns the metadata, for [`finish_meta`].
+/// Starts an episode's recording: the metadata written at its start (teleop or autonomous; the
+/// outcome fields are filled by [`finish_meta`]) and its instruction, both at t = 0, to the tap.
+/// Returns the metadata, for [`finish_meta`].
 pub fn begin_episode(
     tap: &crate::recorder::Tap,
     cfg: &CollectConfig,
@@ -454,28 +455,7 @@ pub fn begin_episode(
     mode: &str,
     seed: u64,
 ) -> Result<EpisodeMeta, EdgeError> {
-    let meta = start_meta(cfg, spec, cameras, mode, seed)?;
-    tap.send(TapMsg::Meta {
-        stamp_ns: 0,
-        meta: Box::new(meta.clone()),
-    })?;
-    tap.send(TapMsg::Instruction {
-        stamp_ns: 0,
-        text: cfg.instruction.clone(),
-    })?;
-    Ok(meta)
-}
-
-/// The metadata written at the start of an episode (teleop or autonomous); the outcome fields
-/// are filled by [`finish_meta`].
-pub fn start_meta(
-    cfg: &CollectConfig,
-    spec: &bilat_schemas::robot::RobotSpec,
-    cameras: &[bilat_sim::camera::Camera],
-    mode: &str,
-    seed: u64,
-) -> Result<EpisodeMeta, EdgeError> {
-    Ok(EpisodeMeta {
+    let meta = EpisodeMeta {
         schema_version: SCHEMA_VERSION.to_owned(),
         task: cfg.task.name().to_owned(),
         robot_model: spec.model.clone(),
@@ -503,7 +483,16 @@ pub fn start_meta(
         duration_s: 0.0,
         grasp_start_s: f64::NAN,
         grasp_end_s: f64::NAN,
-    })
+    };
+    tap.send(TapMsg::Meta {
+        stamp_ns: 0,
+        meta: Box::new(meta.clone()),
+    })?;
+    tap.send(TapMsg::Instruction {
+        stamp_ns: 0,
+        text: cfg.instruction.clone(),
+    })?;
+    Ok(meta)
 }
 
 /// Fills the outcome of an episode into its metadata (`finished = true`); returns the end of
