@@ -207,7 +207,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let session = if no_zenoh {
                 None
             } else {
-                Some(open_session(&net)?)
+                let s = open_session(&net)?;
+                if !net.connect.is_empty() {
+                    await_peer(&s);
+                }
+                Some(s)
             };
             let _token = match &session {
                 Some(s) => Some(edge_token(s, &robot_id)?),
@@ -377,4 +381,22 @@ fn stages_text(names: &[&str], stages: &[Option<f64>]) -> String {
         })
         .collect::<Vec<_>>()
         .join("  ")
+}
+
+/// With `--connect`, waits (up to 2 s) until the session has a peer and then 0.2 s more for
+/// its subscriptions to arrive, so that the start of the first episode (its metadata, the
+/// instruction, the first joint states) is not published before the subscribers are there:
+/// collection runs many times faster than real time, so a few tens of milliseconds of link
+/// set-up were a second of the episode. Without a peer by then it goes on (and says so).
+fn await_peer(session: &zenoh::Session) {
+    use zenoh::Wait as _;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
+    while session.info().peers_zid().wait().next().is_none() {
+        if std::time::Instant::now() >= deadline {
+            tracing::warn!("zenoh: no peer connected after 2 s; publishing anyway");
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(200));
 }
