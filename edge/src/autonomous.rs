@@ -49,9 +49,9 @@ pub const ANGLE_SATURATION_RAD: f64 = 0.3;
 /// and still be accepted, saturated to the limit. The torques a policy learns are the
 /// operator's force estimates (RFOB) of the demonstrations, which exceed the actuator limit
 /// where the operator pushes the follower into something (measured: up to 34 N·m on an
-/// ALPHA-α elbow whose limit is 10 N·m, as the fingers met the table coming down behind the
-/// sponge); the follower's drive saturates there anyway. Farther out the chunk is rejected as
-/// wrong.
+/// ALPHA-α elbow whose limit is 10 N·m, when the operator's script still drove the wrists into
+/// their stops and the fingers onto the table; ≤ 4 N·m since); the follower's drive saturates
+/// there anyway. Farther out the chunk is rejected as wrong.
 pub const TORQUE_SATURATION_FACTOR: f64 = 4.0;
 /// Slack factor on the velocity limits when checking a chunk.
 pub const VELOCITY_SLACK: f64 = 1.5;

@@ -16,6 +16,7 @@ use bilat_schemas::robot::{JointKind, RobotSpec};
 use bilat_sim::bimanual::{BimanualOperator, BimanualParams};
 use bilat_sim::camera::{Camera, Renderer, cup_cell_cameras};
 use bilat_sim::cell::{Cell, StageTracker, TeleopOperator};
+use bilat_sim::disturbance::Pushes;
 use bilat_sim::omx;
 use bilat_sim::operator::{GripIntent, Operator, OperatorParams};
 use bilat_sim::sponge::{SpongeTwistingCell, sponge_cell_cameras};
@@ -114,7 +115,17 @@ pub struct CollectConfig {
     pub force: bool,
     /// Bilateral controller settings.
     pub controller: BilateralConfig,
+    /// Peak acceleration of the random pushes on the follower's arm joints in free motion
+    /// [rad/s²]: joint j is pushed with up to `push · 2·J_j` N·m, J_j the cell's nominal
+    /// inertia, 2J that of the coupled leader–follower pair (`sim::disturbance`; DART-style
+    /// recovery data). 0 = none.
+    pub push_rad_s2: f64,
 }
+
+/// Mean pause between two pushes on the follower [s].
+pub const PUSH_MEAN_PAUSE_S: f64 = 0.5;
+/// Largest push accepted [rad/s²] (pushes this hard throw the arm about).
+pub const MAX_PUSH_RAD_S2: f64 = 200.0;
 
 impl CollectConfig {
     /// Defaults for a task and instruction.
@@ -132,6 +143,7 @@ impl CollectConfig {
             max_duration_s: 20.0,
             force: false,
             controller: BilateralConfig::default(),
+            push_rad_s2: 0.0,
         }
     }
 
@@ -173,6 +185,13 @@ impl CollectConfig {
             return Err(EdgeError::Config(format!(
                 "period_s = {} s: the simulation steps at {STEP_S} s, the controller must run at the same period",
                 self.controller.period_s
+            )));
+        }
+        if !(0.0..=MAX_PUSH_RAD_S2).contains(&self.push_rad_s2) {
+            return Err(EdgeError::Config(format!(
+                "--push {}: the push peak is an acceleration, 0 to {MAX_PUSH_RAD_S2} rad/s² \
+                 (0 = no pushes)",
+                self.push_rad_s2
             )));
         }
         self.controller.validate(self.task.spec().dof())?;
@@ -364,6 +383,16 @@ where
     let (mut leader_tau, mut follower_tau) = (zeros.clone(), zeros);
     let mut done_since: Option<u64> = None;
     let mut fid = FidelityAcc::new(&spec);
+    let inertia = cell.nominal_inertia_kg_m2();
+    let amplitude_nm = spec
+        .joints()
+        .zip(&inertia)
+        .map(|(j, inertia)| match j.kind {
+            JointKind::Revolute => (cfg.push_rad_s2 * 2.0 * inertia).min(j.max_torque_nm),
+            JointKind::Gripper => 0.0,
+        })
+        .collect();
+    let mut pushes = Pushes::new(seed, amplitude_nm, PUSH_MEAN_PAUSE_S);
     for tick in 0..max_ticks {
         let t = tick as f64 * STEP_S;
         cell.read_joints(Role::Leader, &mut ql, &mut vl);
@@ -377,6 +406,12 @@ where
         for j in 0..n {
             leader_tau[j] = cmd.leader[j] + hand[j];
             follower_tau[j] = cmd.follower[j];
+        }
+        if cfg.push_rad_s2 > 0.0 {
+            // Free motion only, never while the fingers touch something: the grip's force is
+            // what the demonstrations teach, and a push there knocks the object over.
+            let allowed = operator.free_motion() && !cell.gripper_contact();
+            pushes.add_torques(t, allowed, &mut follower_tau);
         }
         cell.set_joint_torques(Role::Leader, &leader_tau);
         cell.set_joint_torques(Role::Follower, &follower_tau);

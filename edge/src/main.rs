@@ -113,6 +113,12 @@ enum Command {
         /// Don't publish on Zenoh (recording only).
         #[arg(long)]
         no_zenoh: bool,
+        /// Push the follower off the operator's path at random in free motion (DART-style
+        /// recovery data for the policy): peak push acceleration [rad/s²] of one arm joint at a
+        /// time, 0.15–0.35 s, about 0.7 s apart; never near the object. 50 moves a joint by
+        /// 0.1–0.2 rad. 0 = no pushes.
+        #[arg(long, default_value_t = 0.0)]
+        push: f64,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -198,9 +204,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             seed,
             out,
             no_zenoh,
+            push,
             net,
         } => {
-            let cfg = cell.config(out, seed, episodes)?;
+            let mut cfg = cell.config(out, seed, episodes)?;
+            cfg.push_rad_s2 = push;
             let robot_id = cfg.robot_id.clone();
             let intent = cfg.validate()?;
             prepare_out(&cfg.out)?;

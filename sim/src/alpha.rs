@@ -18,6 +18,7 @@
 use nalgebra::Vector3;
 
 use crate::kinematics::{ChainLink, PlanarArm, chain_gravity_torque};
+use bilat_schemas::robot::RobotSpec;
 
 /// Joints per arm (6 revolute + gripper motor).
 pub const ARM_JOINTS: usize = 7;
@@ -151,6 +152,22 @@ pub fn inverse_kinematics(
 ) -> Option<[f64; REVOLUTE_JOINTS]> {
     let q = PLANAR.inverse(target_m, pitch_down_rad)?;
     Some([q[0], q[1], q[2], 0.0, q[3], roll_rad])
+}
+
+/// [`inverse_kinematics`] with the hand as level as the joint limits of
+/// [`RobotSpec::alpha_alpha`] (narrowed by `margin_rad`) allow: the smallest pitch down that
+/// keeps the yaw, shoulder, elbow and wrist pitch (joints 1, 2, 3, 5) inside them. Returns the
+/// angles and the pitch; `None` when no pitch does.
+pub fn inverse_kinematics_within_limits(
+    target_m: &Vector3<f64>,
+    roll_rad: f64,
+    margin_rad: f64,
+) -> Option<([f64; REVOLUTE_JOINTS], f64)> {
+    let spec = RobotSpec::alpha_alpha();
+    let j = &spec.arms[0].joints;
+    let limits = [0, 1, 2, 4].map(|k| (j[k].lower_rad + margin_rad, j[k].upper_rad - margin_rad));
+    let (q, pitch) = PLANAR.inverse_within_limits(target_m, &limits)?;
+    Some(([q[0], q[1], q[2], 0.0, q[3], roll_rad], pitch))
 }
 
 /// Grip centre [m] in the base frame for joint angles 1–6.

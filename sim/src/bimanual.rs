@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::{GripIntent, OperatorParams};
+use crate::operator::{GripIntent, OperatorParams, SQUEEZE_DAMPING_NM_S, SQUEEZE_RAMP_S};
 use crate::physics::min_jerk;
 use crate::sponge::{SpongeLayout, to_base_frame};
 
@@ -57,11 +57,6 @@ pub const CLOSE_GAIN_NM_S: f64 = 0.05;
 /// something — with the arm's compliance there the squeeze itself tilted the hands and the
 /// block tipped in the fingers.
 pub const WRIST_BANDWIDTH_FACTOR: [f64; REVOLUTE_JOINTS] = [3.0, 3.0, 3.0, 3.0, 3.0, 3.0];
-/// Damping of the squeezing hand on the gripper [N·m·s/rad]: a hand squeezing a sponge does
-/// not bounce (without it the coupled pair rang at ~4 Hz on the sponge's stiffness).
-pub const SQUEEZE_DAMPING_NM_S: f64 = 0.03;
-/// Time over which the squeeze builds up to the intended grip after contact [s].
-pub const SQUEEZE_RAMP_S: f64 = 0.3;
 /// A felt opening of the gripper this far below where it settled means the grip gives [rad].
 pub const GIVE_RAD: f64 = 0.08;
 
@@ -221,9 +216,18 @@ impl BimanualOperator {
                 if phase >= SpongePhase::Lift {
                     p += Vector3::new(0.0, 0.0, lift_jitter.z);
                 }
-                q[arm] = alpha::inverse_kinematics(&p, 0.0, roll).ok_or_else(|| {
-                    format!("operator: waypoint {p:?} of arm {arm} for {phase:?} is out of reach")
-                })?;
+                q[arm] = alpha::inverse_kinematics_within_limits(
+                    &p,
+                    roll,
+                    crate::operator::WAYPOINT_LIMIT_MARGIN_RAD,
+                )
+                .ok_or_else(|| {
+                    format!(
+                        "operator: waypoint {p:?} of arm {arm} for {phase:?} is out of reach \
+                         within the joint limits"
+                    )
+                })?
+                .0;
             }
             let scale = rng.random_range(0.88..1.12);
             waypoints.push((phase, q, duration * scale));
@@ -381,6 +385,10 @@ impl TeleopOperator for BimanualOperator {
 
     fn phase_name(&self) -> &'static str {
         self.phase().name()
+    }
+
+    fn free_motion(&self) -> bool {
+        matches!(self.phase(), SpongePhase::Reach | SpongePhase::PreGrasp)
     }
 
     fn finished(&self) -> bool {

@@ -49,6 +49,9 @@ pub trait TeleopOperator {
     fn phase_name(&self) -> &'static str;
     /// The script is finished.
     fn finished(&self) -> bool;
+    /// The hands move in free space, away from the object (where collection may push the
+    /// follower off the path, `sim::disturbance`, without knocking the object over).
+    fn free_motion(&self) -> bool;
 }
 
 /// Task-stage detection from a cell's physics state.

@@ -18,6 +18,9 @@ pub struct PlanarArm {
     pub hand_m: f64,
 }
 
+/// Pitch steps searched by [`PlanarArm::inverse_within_limits`] [rad].
+pub const PITCH_STEP_RAD: f64 = 0.01;
+
 impl PlanarArm {
     /// Inverse kinematics for a grip centre position [m] (base frame) with the hand pitched
     /// down by `pitch_down_rad` (0 = horizontal): `[yaw, shoulder, elbow, wrist]`, elbow up.
@@ -42,6 +45,29 @@ impl PlanarArm {
         let q3 = -(elev2 + delta) - q2;
         let q4 = pitch_down_rad - q2 - q3;
         Some([yaw, q2, q3, q4])
+    }
+
+    /// Inverse kinematics with the hand as level as `limits` allow: the smallest pitch down
+    /// (0 to π/2, in [`PITCH_STEP_RAD`] steps) whose solution keeps `[yaw, shoulder, elbow,
+    /// wrist]` within `limits` (`(lower, upper)` per joint [rad]). Returns the angles and the
+    /// pitch; `None` when no pitch does (out of reach, or reachable only past a limit).
+    ///
+    /// A level hand low and close to the base needs the elbow and the wrist folded past their
+    /// stops; a teleoperator there tilts the hand instead of pushing the arm into them.
+    pub fn inverse_within_limits(
+        &self,
+        target_m: &Vector3<f64>,
+        limits: &[(f64, f64); 4],
+    ) -> Option<([f64; 4], f64)> {
+        let steps = (std::f64::consts::FRAC_PI_2 / PITCH_STEP_RAD).floor() as usize;
+        (0..=steps).find_map(|i| {
+            let pitch = i as f64 * PITCH_STEP_RAD;
+            let q = self.inverse(target_m, pitch)?;
+            q.iter()
+                .zip(limits)
+                .all(|(a, (lo, hi))| (lo..=hi).contains(&a))
+                .then_some((q, pitch))
+        })
     }
 
     /// Grip centre [m] in the base frame for `[yaw, shoulder, elbow, wrist]`.

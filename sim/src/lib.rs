@@ -15,6 +15,7 @@ pub mod alpha;
 pub mod bimanual;
 pub mod camera;
 pub mod cell;
+pub mod disturbance;
 pub mod kinematics;
 pub mod omx;
 pub mod operator;

@@ -14,6 +14,7 @@
 use nalgebra::{Rotation3, Vector3};
 
 use crate::kinematics::PlanarArm;
+use bilat_schemas::robot::RobotSpec;
 
 /// Joint1 origin in the robot base frame [m] (base on the table top).
 pub const J1_M: [f64; 3] = [0.0, 0.0, 0.017];
@@ -130,6 +131,20 @@ pub fn inverse_kinematics(target_m: &Vector3<f64>, pitch_down_rad: f64) -> Optio
     PLANAR.inverse(target_m, pitch_down_rad)
 }
 
+/// [`PlanarArm::inverse_within_limits`] with the limits of [`RobotSpec::open_manipulator_x`]
+/// narrowed by `margin_rad`: the grip centre reached with the hand as level as the joint
+/// limits allow. Returns the angles and the pitch down.
+pub fn inverse_kinematics_within_limits(
+    target_m: &Vector3<f64>,
+    margin_rad: f64,
+) -> Option<([f64; 4], f64)> {
+    let spec = RobotSpec::open_manipulator_x();
+    let j = &spec.arms[0].joints;
+    let limits =
+        std::array::from_fn(|k| (j[k].lower_rad + margin_rad, j[k].upper_rad - margin_rad));
+    PLANAR.inverse_within_limits(target_m, &limits)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,6 +162,35 @@ mod tests {
             assert!((e - t).norm() < 1e-9, "{t:?} -> {q:?} -> {e:?}");
         }
         assert!(inverse_kinematics(&Vector3::new(1.0, 0.0, 0.0), 0.0).is_none());
+    }
+
+    #[test]
+    fn ik_within_limits_tilts_the_hand_only_where_a_level_one_hits_a_stop() {
+        let spec = RobotSpec::open_manipulator_x();
+        // Reachable level: pitch 0, the plain solution.
+        let far = Vector3::new(0.237, 0.0, 0.045);
+        let (q, pitch) = inverse_kinematics_within_limits(&far, 0.1).expect("reachable");
+        assert_eq!(pitch, 0.0);
+        assert_eq!(Some(q), inverse_kinematics(&far, 0.0));
+        // Low and close: level needs joint4 below its limit (−1.79 rad); tilted it does not.
+        let near = Vector3::new(0.15, 0.05, 0.045);
+        let level = inverse_kinematics(&near, 0.0).expect("reachable level");
+        assert!(level[3] < spec.arms[0].joints[3].lower_rad, "{level:?}");
+        let (q, pitch) = inverse_kinematics_within_limits(&near, 0.1).expect("reachable tilted");
+        assert!(pitch > 0.3 && pitch < 1.2, "pitch {pitch}");
+        for (a, j) in q.iter().zip(&spec.arms[0].joints) {
+            assert!(*a >= j.lower_rad + 0.1 && *a <= j.upper_rad - 0.1, "{q:?}");
+        }
+        assert!((grip_centre_m(&q) - near).norm() < 1e-9);
+        // The smallest such pitch: one step less violates a limit.
+        let less = inverse_kinematics(&near, pitch - crate::kinematics::PITCH_STEP_RAD)
+            .expect("reachable");
+        assert!(
+            less.iter()
+                .zip(&spec.arms[0].joints)
+                .any(|(a, j)| *a < j.lower_rad + 0.1 || *a > j.upper_rad - 0.1)
+        );
+        assert!(inverse_kinematics_within_limits(&Vector3::new(1.0, 0.0, 0.0), 0.1).is_none());
     }
 
     #[test]

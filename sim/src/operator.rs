@@ -99,10 +99,30 @@ impl Default for OperatorParams {
     }
 }
 
+/// How far inside every arm joint limit the scripts' waypoints stay (cup and sponge) [rad].
+/// The hand is held level where it can be and tilted down just enough where a level hand would
+/// need a joint past its stop (behind the cup or sponge, low and close to the base). The level
+/// waypoints drove the arm into its stops: the cup leader was pinned at joint3's and joint4's
+/// limits for 1.3–1.7 s per episode, the hand pushing down on something (follower joint2 up
+/// to 13 N·m, 0.17 N·m since), the ALPHA-α wrists for ~1 s (elbows up to 35 N·m, ≤ 4 since),
+/// a motion no policy should learn and one that put its chunks past the limits.
+pub const WAYPOINT_LIMIT_MARGIN_RAD: f64 = 0.1;
+
 /// Speed at which the operator closes the gripper in free space [rad/s of Joint5].
 pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
 /// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
 pub const CLOSE_GAIN_NM_S: f64 = 0.05;
+/// Damping of the squeezing hand on the gripper [N·m·s/rad]: a hand squeezing something does
+/// not bounce. Without it the coupled gripper pair rang at ~4 Hz on the cup wall's (and the
+/// sponge's) stiffness for ~3 s, so the cup operator, waiting to feel the grip settle, held
+/// still until its 4 s timeout in every demonstration.
+pub const SQUEEZE_DAMPING_NM_S: f64 = 0.03;
+/// Time constant over which the hand feels the gripper's motion [s]: the grip is felt to
+/// settle when the fingers stop closing, not when the 8–12 Hz tremor of the squeeze stops
+/// (it never does; with the raw velocity the strong grip was never felt to settle).
+pub const FEEL_TIME_CONSTANT_S: f64 = 0.1;
+/// Time over which the squeeze builds up to the intended grip after contact [s].
+pub const SQUEEZE_RAMP_S: f64 = 0.3;
 
 /// Script phases, in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -172,6 +192,10 @@ pub struct Operator {
     stall_s: f64,
     /// The fingers have been felt to meet the cup: squeeze with the intended grip from now on.
     contact_felt: bool,
+    /// When the contact was felt [s].
+    contact_since_s: f64,
+    /// Gripper velocity as the hand feels it: low-passed over [`FEEL_TIME_CONSTANT_S`] [rad/s].
+    felt_grip_velocity: f64,
 }
 
 impl Operator {
@@ -250,8 +274,13 @@ impl Operator {
         ];
         let mut waypoints = vec![(Phase::Settle, [0.0; 4], 0.3)];
         for (phase, p, duration) in pts {
-            let q = omx::inverse_kinematics(&p, 0.0)
-                .ok_or_else(|| format!("operator: waypoint {p:?} for {phase:?} is out of reach"))?;
+            let (q, _pitch) = omx::inverse_kinematics_within_limits(&p, WAYPOINT_LIMIT_MARGIN_RAD)
+                .ok_or_else(|| {
+                    format!(
+                        "operator: waypoint {p:?} for {phase:?} is out of reach within the \
+                             joint limits"
+                    )
+                })?;
             let scale = rng.random_range(0.88..1.12);
             waypoints.push((phase, q, duration * scale));
         }
@@ -273,6 +302,8 @@ impl Operator {
             tremor_hz,
             stall_s: 0.0,
             contact_felt: false,
+            contact_since_s: 0.0,
+            felt_grip_velocity: 0.0,
         })
     }
 
@@ -319,6 +350,8 @@ impl Operator {
             let qd = self.from[j] + s * (goal[j] - self.from[j]) + tremor;
             out[j] = self.stiffness[j] * (qd - angle[j]) - self.damping[j] * velocity[j];
         }
+        self.felt_grip_velocity +=
+            (velocity[4] - self.felt_grip_velocity) * (dt_s / FEEL_TIME_CONSTANT_S).min(1.0);
         let squeezing = matches!(
             phase,
             Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower
@@ -331,15 +364,17 @@ impl Operator {
             // Close at a steady finger speed (velocity-controlled hand), never pushing harder
             // than the intended grip: on contact the fingers stop and the squeeze settles at
             // the intended torque.
-            if angle[4] > omx::GRIPPER_OPEN_RAD + 1.0 && velocity[4] < 0.2 {
+            if !self.contact_felt && angle[4] > omx::GRIPPER_OPEN_RAD + 1.0 && velocity[4] < 0.2 {
                 self.contact_felt = true;
+                self.contact_since_s = t_s;
             }
-            let push = if self.contact_felt {
-                f64::INFINITY
+            if self.contact_felt {
+                // Build the squeeze up over SQUEEZE_RAMP_S, damped by the hand.
+                let ramp = ((t_s - self.contact_since_s) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
+                ramp * self.grip_nm * tremor - SQUEEZE_DAMPING_NM_S * velocity[4]
             } else {
-                CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity[4])
-            };
-            push.min(self.grip_nm * tremor)
+                (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity[4])).min(self.grip_nm * tremor)
+            }
         } else {
             self.contact_felt = false;
             self.gripper_open(angle[4], velocity[4])
@@ -349,7 +384,8 @@ impl Operator {
         let elapsed = t_s - self.phase_start_s;
         let done = match phase {
             Phase::Close => {
-                let stalled = velocity[4].abs() < 0.05 && angle[4] > omx::GRIPPER_OPEN_RAD + 0.8;
+                let stalled =
+                    self.felt_grip_velocity.abs() < 0.05 && angle[4] > omx::GRIPPER_OPEN_RAD + 0.8;
                 self.stall_s = if stalled { self.stall_s + dt_s } else { 0.0 };
                 elapsed >= duration && self.stall_s > 0.25 || elapsed > 4.0
             }
@@ -388,6 +424,12 @@ impl crate::cell::TeleopOperator for Operator {
     }
     fn finished(&self) -> bool {
         self.phase() == Phase::Done
+    }
+    fn free_motion(&self) -> bool {
+        matches!(
+            self.phase(),
+            Phase::Reach | Phase::PreGrasp | Phase::Retreat | Phase::Home
+        )
     }
 }
 

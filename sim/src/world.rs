@@ -669,11 +669,14 @@ mod tests {
         let layout = cell.layout();
         let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
         let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
-        let high =
-            omx::inverse_kinematics(&(cup - 0.07 * radial + Vector3::new(0.0, 0.0, 0.08)), 0.0)
-                .expect("reachable");
-        let pre = omx::inverse_kinematics(&(cup - 0.07 * radial), 0.0).expect("reachable");
-        let q_goal = omx::inverse_kinematics(&cup, 0.0).expect("reachable");
+        let ik = |p: Vector3<f64>| {
+            omx::inverse_kinematics_within_limits(&p, 0.1)
+                .expect("reachable")
+                .0
+        };
+        let high = ik(cup - 0.07 * radial + Vector3::new(0.0, 0.0, 0.08));
+        let pre = ik(cup - 0.07 * radial);
+        let q_goal = ik(cup);
         let (mut q, mut v) = ([0.0; ARM_DOF], [0.0; ARM_DOF]);
         let mut grip_tau = -0.2;
         for step in 0..6000 {
