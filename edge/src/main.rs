@@ -265,6 +265,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cfg.task.success_text(),
                 cfg.out.display()
             );
+            if session.is_some() {
+                // The last episode's outcome was put just now: give it time to reach the
+                // subscribers before the liveliness token goes (a dashboard that sees the edge
+                // gone first finalises without it; seen once in CI at 20× real time).
+                std::thread::sleep(std::time::Duration::from_millis(300));
+            }
             Ok(())
         }
         Command::Run {
