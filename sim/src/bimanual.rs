@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::{GripIntent, OperatorParams, SQUEEZE_DAMPING_NM_S, SQUEEZE_RAMP_S};
+use crate::operator::{GripIntent, OperatorParams, squeeze_torque_nm};
 use crate::physics::min_jerk;
 use crate::sponge::{SpongeLayout, to_base_frame};
 
@@ -48,10 +48,6 @@ impl Default for BimanualParams {
     }
 }
 
-/// Speed at which the operator closes a gripper in free space [rad/s of joint7].
-pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
-/// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
-pub const CLOSE_GAIN_NM_S: f64 = 0.05;
 /// Hand bandwidth per joint relative to `hand_bandwidth_rad_s`: the operator holds the hand's
 /// orientation (forearm roll, wrist pitch, hand roll) firmly, as people do when they twist
 /// something — with the arm's compliance there the squeeze itself tilted the hands and the
@@ -118,8 +114,8 @@ pub struct BimanualOperator {
     tremor_phase: [[f64; ARM_JOINTS]; 2],
     tremor_hz: [[f64; ARM_JOINTS]; 2],
     stall_s: [f64; 2],
-    contact_felt: [bool; 2],
-    contact_since_s: [f64; 2],
+    /// When each gripper's contact was felt [s]; `None` before.
+    contact_since_s: [Option<f64>; 2],
     settled_angle: [Option<f64>; 2],
     boost: [f64; 2],
 }
@@ -253,8 +249,7 @@ impl BimanualOperator {
             tremor_phase,
             tremor_hz,
             stall_s: [0.0; 2],
-            contact_felt: [false; 2],
-            contact_since_s: [0.0; 2],
+            contact_since_s: [None; 2],
             settled_angle: [None; 2],
             boost: [1.0; 2],
         })
@@ -295,9 +290,11 @@ impl BimanualOperator {
                 * (std::f64::consts::TAU * self.tremor_hz[arm][6] * t_s
                     + self.tremor_phase[arm][6])
                     .sin();
-        if !self.contact_felt[arm] && angle > alpha::GRIPPER_OPEN_RAD + 1.0 && velocity < 0.2 {
-            self.contact_felt[arm] = true;
-            self.contact_since_s[arm] = t_s;
+        if self.contact_since_s[arm].is_none()
+            && angle > alpha::GRIPPER_OPEN_RAD + 1.0
+            && velocity < 0.2
+        {
+            self.contact_since_s[arm] = Some(t_s);
         }
         if phase >= SpongePhase::Lift && self.settled_angle[arm].is_none() {
             self.settled_angle[arm] = Some(angle);
@@ -308,15 +305,8 @@ impl BimanualOperator {
         {
             self.boost[arm] = (self.boost[arm] + 0.5e-3).min(self.grip_max_nm / self.grip_nm[arm]);
         }
-        if self.contact_felt[arm] {
-            // Build the squeeze up over SQUEEZE_RAMP_S, damped by the hand.
-            let ramp = ((t_s - self.contact_since_s[arm]) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
-            let target = self.grip_nm[arm] * self.boost[arm] * tremor;
-            ramp * target - SQUEEZE_DAMPING_NM_S * velocity
-        } else {
-            (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity))
-                .min(self.grip_nm[arm] * self.boost[arm] * tremor)
-        }
+        let grip_nm = self.grip_nm[arm] * self.boost[arm] * tremor;
+        squeeze_torque_nm(self.contact_since_s[arm], t_s, grip_nm, velocity)
     }
 }
 
@@ -354,7 +344,7 @@ impl TeleopOperator for BimanualOperator {
             out[o + 6] = if phase >= SpongePhase::Close {
                 self.squeeze(arm, t_s, ga, gv, phase)
             } else {
-                self.contact_felt[arm] = false;
+                self.contact_since_s[arm] = None;
                 self.gripper_open(ga, gv)
             };
         }

@@ -28,6 +28,8 @@ struct Push {
 pub struct Pushes {
     rng: ChaCha8Rng,
     amplitude_nm: Vec<f64>,
+    /// The joints with a non-zero amplitude.
+    pushable: Vec<usize>,
     mean_pause_s: f64,
     next_s: f64,
     current: Option<Push>,
@@ -39,9 +41,13 @@ impl Pushes {
     pub fn new(seed: u64, amplitude_nm: Vec<f64>, mean_pause_s: f64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xDA27_0051);
         let first = Self::pause(&mut rng, mean_pause_s);
+        let pushable = (0..amplitude_nm.len())
+            .filter(|&j| amplitude_nm[j] > 0.0)
+            .collect();
         Self {
             rng,
             amplitude_nm,
+            pushable,
             mean_pause_s,
             next_s: first,
             current: None,
@@ -66,15 +72,10 @@ impl Pushes {
                 return;
             }
         }
-        let pushable = self.amplitude_nm.iter().filter(|a| **a > 0.0).count();
-        if !allowed || t_s < self.next_s || pushable == 0 {
+        if !allowed || t_s < self.next_s || self.pushable.is_empty() {
             return;
         }
-        let k = self.rng.random_range(0..pushable);
-        let joint = (0..self.amplitude_nm.len())
-            .filter(|&j| self.amplitude_nm[j] > 0.0)
-            .nth(k)
-            .expect("k < pushable");
+        let joint = self.pushable[self.rng.random_range(0..self.pushable.len())];
         let sign = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
         let torque_nm = sign * self.amplitude_nm[joint] * self.rng.random_range(0.5..1.0);
         let duration_s = self.rng.random_range(PUSH_DURATION_S.0..PUSH_DURATION_S.1);

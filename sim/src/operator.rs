@@ -124,6 +124,25 @@ pub const FEEL_TIME_CONSTANT_S: f64 = 0.1;
 /// Time over which the squeeze builds up to the intended grip after contact [s].
 pub const SQUEEZE_RAMP_S: f64 = 0.3;
 
+/// The squeezing hand's torque on a gripper [N·m] (cup and sponge operators): before contact
+/// it closes at a steady finger speed ([`CLOSE_SPEED_RAD_S`], velocity-controlled hand), never
+/// pushing harder than `grip_nm`; from the contact felt at `contact_since_s` it builds the
+/// squeeze up to `grip_nm` over [`SQUEEZE_RAMP_S`], damped by the hand.
+pub fn squeeze_torque_nm(
+    contact_since_s: Option<f64>,
+    t_s: f64,
+    grip_nm: f64,
+    velocity: f64,
+) -> f64 {
+    match contact_since_s {
+        Some(since) => {
+            let ramp = ((t_s - since) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
+            ramp * grip_nm - SQUEEZE_DAMPING_NM_S * velocity
+        }
+        None => (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity)).min(grip_nm),
+    }
+}
+
 /// Script phases, in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Phase {
@@ -190,10 +209,9 @@ pub struct Operator {
     tremor_phase: [f64; 5],
     tremor_hz: [f64; 5],
     stall_s: f64,
-    /// The fingers have been felt to meet the cup: squeeze with the intended grip from now on.
-    contact_felt: bool,
-    /// When the contact was felt [s].
-    contact_since_s: f64,
+    /// When the fingers were felt to meet the cup (squeeze with the intended grip from then
+    /// on) [s]; `None` before.
+    contact_since_s: Option<f64>,
     /// Gripper velocity as the hand feels it: low-passed over [`FEEL_TIME_CONSTANT_S`] [rad/s].
     felt_grip_velocity: f64,
 }
@@ -301,8 +319,7 @@ impl Operator {
             tremor_phase,
             tremor_hz,
             stall_s: 0.0,
-            contact_felt: false,
-            contact_since_s: 0.0,
+            contact_since_s: None,
             felt_grip_velocity: 0.0,
         })
     }
@@ -361,22 +378,21 @@ impl Operator {
                 + self.params.grip_tremor
                     * (std::f64::consts::TAU * self.tremor_hz[4] * t_s + self.tremor_phase[4])
                         .sin();
-            // Close at a steady finger speed (velocity-controlled hand), never pushing harder
-            // than the intended grip: on contact the fingers stop and the squeeze settles at
-            // the intended torque.
-            if !self.contact_felt && angle[4] > omx::GRIPPER_OPEN_RAD + 1.0 && velocity[4] < 0.2 {
-                self.contact_felt = true;
-                self.contact_since_s = t_s;
+            // On contact the fingers stop and the squeeze settles at the intended torque.
+            if self.contact_since_s.is_none()
+                && angle[4] > omx::GRIPPER_OPEN_RAD + 1.0
+                && velocity[4] < 0.2
+            {
+                self.contact_since_s = Some(t_s);
             }
-            if self.contact_felt {
-                // Build the squeeze up over SQUEEZE_RAMP_S, damped by the hand.
-                let ramp = ((t_s - self.contact_since_s) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
-                ramp * self.grip_nm * tremor - SQUEEZE_DAMPING_NM_S * velocity[4]
-            } else {
-                (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity[4])).min(self.grip_nm * tremor)
-            }
+            squeeze_torque_nm(
+                self.contact_since_s,
+                t_s,
+                self.grip_nm * tremor,
+                velocity[4],
+            )
         } else {
-            self.contact_felt = false;
+            self.contact_since_s = None;
             self.gripper_open(angle[4], velocity[4])
         };
         // Phase transitions: timed, except closing (until the grip is felt to settle) and
