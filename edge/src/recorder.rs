@@ -368,7 +368,8 @@ impl std::fmt::Debug for Recorder {
 impl Recorder {
     /// Creates the file synchronously (an unwritable path is an error here, before any
     /// simulation runs), writes schemas and channels, declares the Zenoh publishers (once, with
-    /// `CongestionControl::Drop` so a slow network never stalls recording) and spawns the
+    /// `CongestionControl::Drop` so a slow network never stalls recording, except for the
+    /// episode metadata and instruction, a few messages per episode) and spawns the
     /// `bilat-recorder` thread.
     pub fn start(cfg: RecorderConfig, zenoh: Option<zenoh::Session>) -> Result<Self, EdgeError> {
         cfg.validate()?;
@@ -588,9 +589,19 @@ impl Sink {
                 Some(_) if stream == Stream::ActionChunk => None,
                 Some(s) => {
                     let key = stream.key(&cfg.robot_id);
+                    // The few messages that say what an episode is and how it ended wait for
+                    // the link (this thread, never the control loop); the streams drop under
+                    // congestion. With Drop the final outcome, put at the end of a burst at
+                    // 20× real time, was lost now and then (dash_live in CI).
+                    let congestion = match stream {
+                        Stream::EpisodeMeta | Stream::Instruction => {
+                            zenoh::qos::CongestionControl::Block
+                        }
+                        _ => zenoh::qos::CongestionControl::Drop,
+                    };
                     let publisher = s
                         .declare_publisher(key.clone())
-                        .congestion_control(zenoh::qos::CongestionControl::Drop)
+                        .congestion_control(congestion)
                         .wait()
                         .map_err(|e| {
                             EdgeError::Zenoh(format!("declaring a publisher on {key}: {e}"))
