@@ -61,9 +61,39 @@ pub struct DatasetConfig {
     pub bad_files: BadFiles,
     /// Smallest standard deviation used for normalisation [units of the dimension]. Default 0.01.
     pub std_floor: f32,
-    /// Predict joint angles and velocities relative to the observed follower state
-    /// ([`Normalization`]). Default on.
+    /// Predict the joint angles and velocities relative to the observed follower state
+    /// ([`Normalization`]; torques stay absolute). Default on.
     pub relative_actions: bool,
+    /// With `relative_actions`: whether the velocities and the grippers are relative too.
+    pub relative_scope: RelativeScope,
+}
+
+/// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
+/// measured from the observed follower state too.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RelativeScope {
+    /// The velocities. Default on. Off, the follower law's damping term Kd(θ̇_ref − θ̇) is no
+    /// longer cancelled by a reference that moves with the observed velocity: on the cup
+    /// (session 9, with angle and velocity noise) the reach then turned the base like the
+    /// demonstrations instead of hesitating and running away — but nothing was picked either
+    /// way, and on the sponge (with `grippers` off too) every trial failed to grab where the
+    /// default grabbed 19/20.
+    pub velocities: bool,
+    /// The grippers' angles (and velocities). Default on. Off, a relative target's small bias
+    /// no longer integrates (measured on the cup: the open gripper drifted shut at ~0.2 rad/s
+    /// from the first second of every trial), but the absolute target regresses to between
+    /// open and closed (cup: 1.7–2.0 rad at the grasp; sponge: closed from the first second).
+    pub grippers: bool,
+}
+
+impl Default for RelativeScope {
+    fn default() -> Self {
+        Self {
+            velocities: true,
+            grippers: true,
+        }
+    }
 }
 
 impl Default for DatasetConfig {
@@ -75,14 +105,15 @@ impl Default for DatasetConfig {
             bad_files: BadFiles::Skip,
             std_floor: 0.01,
             relative_actions: true,
+            relative_scope: RelativeScope::default(),
         }
     }
 }
 
 /// Per-dimension mean and standard deviation of the follower state and the leader action.
 ///
-/// Actions can be *relative*: for the dimensions marked in `action_relative` (the joint angles
-/// and velocities) the network's target is the leader's value minus the follower's value in
+/// Actions can be *relative*: for the dimensions marked in `action_relative` (by default the
+/// joint angles and velocities, [`DatasetConfig`]) the network's target is the leader's value minus the follower's value in
 /// the observation the chunk answers, so the targets are the motion still to come rather than
 /// the whole trajectory's spread. Measured: with absolute angles the validation error of the
 /// `cpu` config stayed larger than a chunk's own motion and every query decoded about the same
@@ -117,10 +148,15 @@ impl Normalization {
         }
     }
 
+    /// Whether action dimension `i` is relative to the observed follower state.
+    pub fn is_relative(&self, i: usize) -> bool {
+        self.action_relative.get(i).copied().unwrap_or(false)
+    }
+
     /// What action dimension `i` is measured from: the raw follower state's value where the
     /// dimension is relative, else 0.
     fn reference(&self, i: usize, state_raw: &[f32]) -> f32 {
-        if self.action_relative.get(i).copied().unwrap_or(false) {
+        if self.is_relative(i) {
             state_raw[i]
         } else {
             0.0
@@ -340,6 +376,25 @@ pub struct Sample {
     pub actions: Vec<f32>,
     /// 1.0 where the action is past the end of the episode (padding), else 0.0; `chunk` values.
     pub action_pad: Vec<f32>,
+}
+
+impl Sample {
+    /// Moves the observed value of state dimension `i` by `delta` (raw units), as if the
+    /// follower had been there, and keeps the targets what they are in raw units: a relative
+    /// target is re-measured from the moved state (it now also contains `−delta`, the way
+    /// back to the demonstrated leader), an absolute one does not change. Training on such
+    /// samples teaches the policy to steer back toward the demonstrations from where it
+    /// finds itself, instead of only continuing from there.
+    pub fn shift_state(&mut self, norm: &Normalization, i: usize, delta: f32) {
+        let d = self.state.len();
+        self.state_raw[i] += delta;
+        self.state[i] += delta / norm.state_std[i];
+        if norm.is_relative(i) {
+            for a in self.actions.chunks_exact_mut(d) {
+                a[i] -= delta / norm.action_std[i];
+            }
+        }
+    }
 }
 
 /// The `.mcap` files in a folder (sorted), or the file itself.
@@ -687,8 +742,17 @@ fn normalization(
 ) -> Normalization {
     let d = episodes[0].state_dim();
     let dof = episodes[0].spec.dof();
+    // Arm angles relative to the follower where asked; velocities and grippers each by their
+    // own flag (see [`RelativeScope`] for what each did in closed loop).
+    let grippers = episodes[0].spec.gripper_indices();
     let action_relative: Vec<bool> = (0..d)
-        .map(|i| config.relative_actions && i < 2 * dof)
+        .map(|i| {
+            let joint = i % dof;
+            let scope = config.relative_scope;
+            config.relative_actions
+                && (i < dof || (scope.velocities && i < 2 * dof))
+                && (scope.grippers || !grippers.contains(&joint))
+        })
         .collect();
     let (mut state, mut action) = (Moments::new(d), Moments::new(d));
     for s in train {
@@ -896,8 +960,8 @@ pub(crate) mod tests {
         assert!(s.images.iter().all(|v| (v - 7.0 / 255.0).abs() < 1e-6));
         assert_eq!(s.images.len(), 2 * 3 * 6 * 8);
         // Actions: leader θ0 at ticks 73, 83, 93, 103 (+0.5).
-        // Angles and velocities are targets relative to the observed follower (θ0 = 73):
-        // the first step's normalised θ0 is the leader's 0.5 lead.
+        // Angles and velocities are targets relative to the observed follower (θ0 = 73): the
+        // first step's normalised θ0 is the leader's 0.5 lead. Torques stay absolute.
         assert_eq!(
             ds.norm.action_relative,
             (0..15).map(|i| i < 10).collect::<Vec<_>>()
@@ -919,6 +983,46 @@ pub(crate) mod tests {
             );
         }
         assert_eq!(s.action_pad, vec![0.0; 4]);
+        // A follower observed 0.2 off (θ0, and the absolute τ0): the relative θ0 targets now
+        // include the way back; the absolute targets and the raw leader are unchanged.
+        let mut shifted = s.clone();
+        shifted.shift_state(&ds.norm, 0, 0.2);
+        shifted.shift_state(&ds.norm, 10, 0.2);
+        assert!((shifted.state_raw[0] - 73.2).abs() < 1e-4);
+        let observed = shifted.state[0] * ds.norm.state_std[0] + ds.norm.state_mean[0];
+        assert!((observed - 73.2).abs() < 1e-3, "{observed}");
+        let lead = shifted.actions[0] * ds.norm.action_std[0] + ds.norm.action_mean[0];
+        assert!((lead - 0.3).abs() < 1e-3, "{lead}");
+        for (k, (a, b)) in s.actions.iter().zip(&shifted.actions).enumerate() {
+            if k % 15 != 0 {
+                assert_eq!(a, b, "target {k} moved");
+            }
+        }
+        let mut back = shifted.actions.clone();
+        for step in back.chunks_mut(15) {
+            ds.norm.denormalize_action(step, &shifted.state_raw);
+        }
+        for (x, y) in back.iter().zip(&a) {
+            assert!((x - y).abs() < 1e-3, "raw leader {x} != {y}");
+        }
+        // Absolute velocities and grippers (the options): only the arm angles stay relative.
+        let arm_only = Dataset::load(
+            std::slice::from_ref(&d),
+            DatasetConfig {
+                relative_scope: RelativeScope {
+                    velocities: false,
+                    grippers: false,
+                },
+                chunk: 4,
+                val_fraction: 0.0,
+                ..DatasetConfig::default()
+            },
+        )
+        .expect("load");
+        assert_eq!(
+            arm_only.norm.action_relative,
+            (0..15).map(|i| i < 4).collect::<Vec<_>>()
+        );
         // Absolute actions (the option): the target is the leader's own value.
         let abs = Dataset::load(
             std::slice::from_ref(&d),

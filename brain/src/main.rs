@@ -8,7 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context as _;
 use bilat_brain::act::ActConfig;
 use bilat_brain::checkpoint;
-use bilat_brain::dataset::{BadFiles, Dataset, DatasetConfig};
+use bilat_brain::dataset::{BadFiles, Dataset, DatasetConfig, RelativeScope};
 use bilat_brain::text::{self, EmbeddingCache, EncoderConfig, EncoderKind};
 use bilat_brain::train::{self, Event, TrainConfig};
 use bilat_schemas::net::{DEFAULT_ENDPOINT, NetArgs, open_session};
@@ -138,6 +138,14 @@ enum Command {
         /// observed follower (the default; measured to give far less flat chunks).
         #[arg(long)]
         absolute_actions: bool,
+        /// Keep the relative angles but predict absolute velocities (the follower's damping is
+        /// then not cancelled; see ARCHITECTURE.md, "Policy status", for what it did).
+        #[arg(long)]
+        absolute_velocities: bool,
+        /// Keep the relative arm targets but predict absolute gripper angles (no drift of a
+        /// held gripper, but the target regresses to between open and closed).
+        #[arg(long)]
+        absolute_grippers: bool,
         /// Noise (σ, normalised units) added to the observed follower velocities in training,
         /// so the policy cannot just continue the current speed (0 = none).
         #[arg(long, default_value_t = 0.0)]
@@ -146,6 +154,11 @@ enum Command {
         /// the grip force comes from the instruction rather than from reading itself back.
         #[arg(long, default_value_t = 0.0)]
         torque_noise: f32,
+        /// Noise (σ, rad) added to the observed follower angles in training, with the relative
+        /// targets re-measured from the noisy angles, so the policy learns to steer back to the
+        /// demonstrations instead of drifting from wherever it finds itself (0 = none).
+        #[arg(long, default_value_t = 0.0)]
+        angle_noise: f32,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -302,8 +315,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             chunk,
             val_data,
             absolute_actions,
+            absolute_velocities,
+            absolute_grippers,
             velocity_noise,
             torque_noise,
+            angle_noise,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -334,6 +350,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 dabi: !no_dabi,
                 bad_files,
                 relative_actions: !absolute_actions,
+                relative_scope: RelativeScope {
+                    velocities: !absolute_velocities,
+                    grippers: !absolute_grippers,
+                },
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;
@@ -377,6 +397,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 transition_fraction,
                 velocity_noise,
                 torque_noise,
+                angle_noise_rad: angle_noise,
                 workers,
                 ..TrainConfig::default()
             };

@@ -58,6 +58,14 @@ pub struct TrainConfig {
     /// so the grip force drifts; with noise the force level has to come from the
     /// instruction and the phase of the task. 0 = none.
     pub torque_noise: f32,
+    /// Standard deviation [rad] of Gaussian noise added to the follower *angles* of each
+    /// training observation, the relative targets re-measured from the noisy angles
+    /// ([`crate::dataset::Sample::shift_state`]): the policy learns the way back to the
+    /// demonstrated leader from near the demonstrations, so a small bias in its relative
+    /// targets no longer integrates into a drift in closed loop. 0 = none. Measured on the cup
+    /// (session 9; with absolute velocities and grippers and velocity noise 0.5): 0.03 made
+    /// joints 2–3 follow the demonstrations' reach; nothing was picked with or without it.
+    pub angle_noise_rad: f32,
     /// Data-parallel workers: each batch is split into this many parts, each forward and
     /// backward pass on its own thread, the gradients added (see `act::parallel`). Default
     /// 1; the CLI's default is the core count.
@@ -77,6 +85,7 @@ impl Default for TrainConfig {
             transition_fraction: 0.5,
             velocity_noise: 0.0,
             torque_noise: 0.0,
+            angle_noise_rad: 0.0,
             workers: 1,
         }
     }
@@ -88,10 +97,15 @@ fn perturb(values: &mut [f32], sigma: f32, rng: &mut impl rand::Rng) {
         return;
     }
     for v in values {
-        let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
-        let u2: f32 = rng.random();
-        *v += sigma * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos();
+        *v += sigma * standard_normal(rng);
     }
+}
+
+/// One draw of N(0, 1) (Box–Muller).
+fn standard_normal(rng: &mut impl rand::Rng) -> f32 {
+    let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
+    let u2: f32 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// What one step or evaluation reports to the caller (progress bars, logs).
@@ -329,6 +343,7 @@ pub fn train(
     for (name, v) in [
         ("velocity noise", cfg.velocity_noise),
         ("torque noise", cfg.torque_noise),
+        ("angle noise", cfg.angle_noise_rad),
     ] {
         if !(v.is_finite() && v >= 0.0) {
             return Err(BrainError::Config(format!(
@@ -448,6 +463,12 @@ pub fn train(
         for s in &mut samples {
             perturb(&mut s.state[dof..2 * dof], cfg.velocity_noise, &mut rng);
             perturb(&mut s.state[2 * dof..], cfg.torque_noise, &mut rng);
+            if cfg.angle_noise_rad > 0.0 {
+                for i in 0..dof {
+                    let e = cfg.angle_noise_rad * standard_normal(&mut rng);
+                    s.shift_state(&ds.norm, i, e);
+                }
+            }
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
         let (loss, grads) = model.loss_and_grads(&batch, true, &vars, cfg.workers)?;

@@ -107,6 +107,13 @@ impl Default for OperatorParams {
 /// to 13 N·m, 0.17 N·m since), the ALPHA-α wrists for ~1 s (elbows up to 35 N·m, ≤ 4 since),
 /// a motion no policy should learn and one that put its chunks past the limits.
 pub const WAYPOINT_LIMIT_MARGIN_RAD: f64 = 0.1;
+/// Height of the reach waypoint behind the cup above the grasp height [m]. A policy that cuts
+/// the corner from here straight into the approach arrives high (measured: one policy's hand
+/// came in 2.4–4 cm above the grasp height, onto the rim, in 5 of 6 trials). 0.035 m was tried
+/// (24/24 demonstrations on seeds 0–11 still stack; at 0.02 m the tilted fingers touch the
+/// table in some layouts): the policies trained on it picked nothing either (0/6, 0/6, 0/20),
+/// so the demonstrations stay as they were.
+pub const REACH_HEIGHT_M: f64 = 0.07;
 
 /// Speed at which the operator closes the gripper in free space [rad/s of Joint5].
 pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
@@ -257,7 +264,7 @@ impl Operator {
         let pts: Vec<(Phase, Vector3<f64>, f64)> = vec![
             (
                 Phase::Reach,
-                cup - 0.08 * radial + Vector3::new(0.0, 0.0, 0.07) + jitter(0.01),
+                cup - 0.08 * radial + Vector3::new(0.0, 0.0, REACH_HEIGHT_M) + jitter(0.01),
                 1.3,
             ),
             (Phase::PreGrasp, cup - 0.075 * radial + jitter(0.004), 0.9),
