@@ -113,8 +113,8 @@ impl Default for DatasetConfig {
 /// Per-dimension mean and standard deviation of the follower state and the leader action.
 ///
 /// Actions can be *relative*: for the dimensions marked in `action_relative` (by default the
-/// joint angles and velocities, [`DatasetConfig`]) the network's target is the leader's value minus the follower's value in
-/// the observation the chunk answers, so the targets are the motion still to come rather than
+/// joint angles and velocities, [`DatasetConfig`]) the network's target is the leader's value
+/// minus the follower's value in the observation the chunk answers, so the targets are the motion still to come rather than
 /// the whole trajectory's spread. Measured: with absolute angles the validation error of the
 /// `cpu` config stayed larger than a chunk's own motion and every query decoded about the same
 /// action (flat chunks). Torques stay absolute (the leader's torque mirrors the follower's, so
@@ -745,10 +745,10 @@ fn normalization(
     // Arm angles relative to the follower where asked; velocities and grippers each by their
     // own flag (see [`RelativeScope`] for what each did in closed loop).
     let grippers = episodes[0].spec.gripper_indices();
+    let scope = config.relative_scope;
     let action_relative: Vec<bool> = (0..d)
         .map(|i| {
             let joint = i % dof;
-            let scope = config.relative_scope;
             config.relative_actions
                 && (i < dof || (scope.velocities && i < 2 * dof))
                 && (scope.grippers || !grippers.contains(&joint))

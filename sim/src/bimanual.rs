@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::{GripIntent, OperatorParams, squeeze_torque_nm};
+use crate::operator::{GripIntent, OperatorParams, Squeeze};
 use crate::physics::min_jerk;
 use crate::sponge::{SpongeLayout, to_base_frame};
 
@@ -114,8 +114,8 @@ pub struct BimanualOperator {
     tremor_phase: [[f64; ARM_JOINTS]; 2],
     tremor_hz: [[f64; ARM_JOINTS]; 2],
     stall_s: [f64; 2],
-    /// When each gripper's contact was felt [s]; `None` before.
-    contact_since_s: [Option<f64>; 2],
+    /// Each hand's squeeze on its gripper.
+    squeeze: [Squeeze; 2],
     settled_angle: [Option<f64>; 2],
     boost: [f64; 2],
 }
@@ -249,7 +249,7 @@ impl BimanualOperator {
             tremor_phase,
             tremor_hz,
             stall_s: [0.0; 2],
-            contact_since_s: [None; 2],
+            squeeze: [Squeeze::default(); 2],
             settled_angle: [None; 2],
             boost: [1.0; 2],
         })
@@ -290,12 +290,6 @@ impl BimanualOperator {
                 * (std::f64::consts::TAU * self.tremor_hz[arm][6] * t_s
                     + self.tremor_phase[arm][6])
                     .sin();
-        if self.contact_since_s[arm].is_none()
-            && angle > alpha::GRIPPER_OPEN_RAD + 1.0
-            && velocity < 0.2
-        {
-            self.contact_since_s[arm] = Some(t_s);
-        }
         if phase >= SpongePhase::Lift && self.settled_angle[arm].is_none() {
             self.settled_angle[arm] = Some(angle);
         }
@@ -306,7 +300,7 @@ impl BimanualOperator {
             self.boost[arm] = (self.boost[arm] + 0.5e-3).min(self.grip_max_nm / self.grip_nm[arm]);
         }
         let grip_nm = self.grip_nm[arm] * self.boost[arm] * tremor;
-        squeeze_torque_nm(self.contact_since_s[arm], t_s, grip_nm, velocity)
+        self.squeeze[arm].torque_nm(t_s, angle - alpha::GRIPPER_OPEN_RAD, velocity, grip_nm)
     }
 }
 
@@ -344,7 +338,7 @@ impl TeleopOperator for BimanualOperator {
             out[o + 6] = if phase >= SpongePhase::Close {
                 self.squeeze(arm, t_s, ga, gv, phase)
             } else {
-                self.contact_since_s[arm] = None;
+                self.squeeze[arm].release();
                 self.gripper_open(ga, gv)
             };
         }

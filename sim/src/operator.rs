@@ -131,22 +131,44 @@ pub const FEEL_TIME_CONSTANT_S: f64 = 0.1;
 /// Time over which the squeeze builds up to the intended grip after contact [s].
 pub const SQUEEZE_RAMP_S: f64 = 0.3;
 
-/// The squeezing hand's torque on a gripper [N·m] (cup and sponge operators): before contact
-/// it closes at a steady finger speed ([`CLOSE_SPEED_RAD_S`], velocity-controlled hand), never
-/// pushing harder than `grip_nm`; from the contact felt at `contact_since_s` it builds the
-/// squeeze up to `grip_nm` over [`SQUEEZE_RAMP_S`], damped by the hand.
-pub fn squeeze_torque_nm(
+/// How far past its open angle a gripper must have closed [rad], and how slowly it must move
+/// [rad/s], for the hand to feel the fingers meet the object.
+pub const CONTACT_CLOSED_RAD: f64 = 1.0;
+/// See [`CONTACT_CLOSED_RAD`].
+pub const CONTACT_VELOCITY_RAD_S: f64 = 0.2;
+
+/// The squeezing hand on one gripper (cup and sponge operators): before contact it closes at
+/// a steady finger speed ([`CLOSE_SPEED_RAD_S`], velocity-controlled hand), never pushing
+/// harder than the grip; once it feels the fingers stop on the object it builds the squeeze up
+/// to the grip over [`SQUEEZE_RAMP_S`], damped by the hand.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Squeeze {
+    /// When the contact was felt [s]; `None` before.
     contact_since_s: Option<f64>,
-    t_s: f64,
-    grip_nm: f64,
-    velocity: f64,
-) -> f64 {
-    match contact_since_s {
-        Some(since) => {
-            let ramp = ((t_s - since) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
-            ramp * grip_nm - SQUEEZE_DAMPING_NM_S * velocity
+}
+
+impl Squeeze {
+    /// The hand's torque on the gripper this tick [N·m]; `closed_rad` is the gripper angle
+    /// past its open angle.
+    pub fn torque_nm(&mut self, t_s: f64, closed_rad: f64, velocity: f64, grip_nm: f64) -> f64 {
+        if self.contact_since_s.is_none()
+            && closed_rad > CONTACT_CLOSED_RAD
+            && velocity < CONTACT_VELOCITY_RAD_S
+        {
+            self.contact_since_s = Some(t_s);
         }
-        None => (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity)).min(grip_nm),
+        match self.contact_since_s {
+            Some(since) => {
+                let ramp = ((t_s - since) / SQUEEZE_RAMP_S).clamp(0.0, 1.0);
+                ramp * grip_nm - SQUEEZE_DAMPING_NM_S * velocity
+            }
+            None => (CLOSE_GAIN_NM_S * (CLOSE_SPEED_RAD_S - velocity)).min(grip_nm),
+        }
+    }
+
+    /// The hand lets go: the next squeeze starts by closing again.
+    pub fn release(&mut self) {
+        self.contact_since_s = None;
     }
 }
 
@@ -216,9 +238,8 @@ pub struct Operator {
     tremor_phase: [f64; 5],
     tremor_hz: [f64; 5],
     stall_s: f64,
-    /// When the fingers were felt to meet the cup (squeeze with the intended grip from then
-    /// on) [s]; `None` before.
-    contact_since_s: Option<f64>,
+    /// The hand's squeeze on the gripper.
+    squeeze: Squeeze,
     /// Gripper velocity as the hand feels it: low-passed over [`FEEL_TIME_CONSTANT_S`] [rad/s].
     felt_grip_velocity: f64,
 }
@@ -326,7 +347,7 @@ impl Operator {
             tremor_phase,
             tremor_hz,
             stall_s: 0.0,
-            contact_since_s: None,
+            squeeze: Squeeze::default(),
             felt_grip_velocity: 0.0,
         })
     }
@@ -386,20 +407,14 @@ impl Operator {
                     * (std::f64::consts::TAU * self.tremor_hz[4] * t_s + self.tremor_phase[4])
                         .sin();
             // On contact the fingers stop and the squeeze settles at the intended torque.
-            if self.contact_since_s.is_none()
-                && angle[4] > omx::GRIPPER_OPEN_RAD + 1.0
-                && velocity[4] < 0.2
-            {
-                self.contact_since_s = Some(t_s);
-            }
-            squeeze_torque_nm(
-                self.contact_since_s,
+            self.squeeze.torque_nm(
                 t_s,
-                self.grip_nm * tremor,
+                angle[4] - omx::GRIPPER_OPEN_RAD,
                 velocity[4],
+                self.grip_nm * tremor,
             )
         } else {
-            self.contact_since_s = None;
+            self.squeeze.release();
             self.gripper_open(angle[4], velocity[4])
         };
         // Phase transitions: timed, except closing (until the grip is felt to settle) and

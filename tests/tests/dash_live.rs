@@ -118,7 +118,7 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
     // 0.5 s instead of 0.2 s for the subscriptions did not change it, so the loss is not (only)
     // at the start; where the edge's puts are lost is not known yet. Up to 1.5 s of the 1 kHz
     // streams may be missing, no more.
-    let startup_allowance = 1500;
+    let missing_allowance = 1500;
     for (role, topic) in [
         ("leader", "/leader/joint_state"),
         ("follower", "/follower/joint_state"),
@@ -129,7 +129,7 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
                 let e = format!("{r}/joints/{j}/{q}/{role}");
                 let got = rows(&s, &e);
                 assert!(
-                    got <= n && got + startup_allowance >= n,
+                    got <= n && got + missing_allowance >= n,
                     "{e}: {got} of {n}"
                 );
             }
@@ -141,7 +141,7 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
         let got = rows(&s, &e);
         // The same 1 s at 100 Hz.
         assert!(
-            got <= n && got + startup_allowance / 10 >= n,
+            got <= n && got + missing_allowance / 10 >= n,
             "{e}: {got} of {n}"
         );
     }
