@@ -10,7 +10,7 @@ use bilat_brain::act::ActConfig;
 use bilat_brain::checkpoint;
 use bilat_brain::dataset::{BadFiles, Dataset, DatasetConfig, RelativeScope};
 use bilat_brain::text::{self, EmbeddingCache, EncoderConfig, EncoderKind};
-use bilat_brain::train::{self, Event, TrainConfig};
+use bilat_brain::train::{self, Event, LrSchedule, TrainConfig};
 use bilat_schemas::net::{DEFAULT_ENDPOINT, NetArgs, open_session};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -159,6 +159,10 @@ enum Command {
         /// demonstrations instead of drifting from wherever it finds itself (0 = none).
         #[arg(long, default_value_t = 0.0)]
         angle_noise: f32,
+        /// Learning-rate schedule over --steps: `cosine` warms up, then decays to zero at the
+        /// last step (removes the drift that a constant rate's noisy last steps leave)
+        #[arg(long, value_enum, default_value_t = LrSchedule::default())]
+        lr_schedule: LrSchedule,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -320,6 +324,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             velocity_noise,
             torque_noise,
             angle_noise,
+            lr_schedule,
         } => {
             let mut act = match config {
                 Preset::Cpu => ActConfig::cpu(),
@@ -398,6 +403,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 velocity_noise,
                 torque_noise,
                 angle_noise_rad: angle_noise,
+                lr_schedule,
                 workers,
                 ..TrainConfig::default()
             };

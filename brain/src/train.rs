@@ -66,6 +66,8 @@ pub struct TrainConfig {
     /// (session 9; with absolute velocities and grippers and velocity noise 0.5): 0.03 made
     /// joints 2–3 follow the demonstrations' reach; nothing was picked with or without it.
     pub angle_noise_rad: f32,
+    /// How the learning rate changes over the `steps` of a training run.
+    pub lr_schedule: LrSchedule,
     /// Data-parallel workers: each batch is split into this many parts, each forward and
     /// backward pass on its own thread, the gradients added (see `act::parallel`). Default
     /// 1; the CLI's default is the core count.
@@ -86,7 +88,45 @@ impl Default for TrainConfig {
             velocity_noise: 0.0,
             torque_noise: 0.0,
             angle_noise_rad: 0.0,
+            lr_schedule: LrSchedule::default(),
             workers: 1,
+        }
+    }
+}
+
+/// The learning rate over a run, as a multiple of the config's `lr`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// The config's rate at every step (the default until session 10).
+    Constant,
+    /// A linear warm-up over the first 2 % of the steps (at most 200), then a cosine decay to
+    /// zero at the last step: the late small steps average out the noise of batch-8
+    /// gradients. Measured on the cup (session 10, relative actions, 3000 steps): at a
+    /// constant rate the prediction at rest was biased by +0.015 rad on joint2, which
+    /// integrates in closed loop (the arm drifted 0.15 rad before the reach, the open gripper
+    /// shut); with the decay the bias is 0.002 rad and the trials follow the
+    /// demonstrations' path about twice as closely.
+    #[default]
+    Cosine,
+}
+
+impl LrSchedule {
+    /// The factor at 0-based `step` of a run of `steps`.
+    pub fn factor(self, step: u64, steps: u64) -> f64 {
+        match self {
+            Self::Constant => 1.0,
+            Self::Cosine => {
+                let steps = steps.max(1) as f64;
+                let warmup = (0.02 * steps).clamp(1.0, 200.0);
+                let s = step as f64;
+                if s < warmup {
+                    (s + 1.0) / warmup
+                } else {
+                    let p = ((s - warmup) / (steps - warmup).max(1.0)).clamp(0.0, 1.0);
+                    0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+                }
+            }
         }
     }
 }
@@ -472,6 +512,7 @@ pub fn train(
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
         let (loss, grads) = model.loss_and_grads(&batch, true, &vars, cfg.workers)?;
+        opt.set_learning_rate(act.lr * cfg.lr_schedule.factor(step, cfg.steps));
         opt.step(&grads)?;
         step += 1;
         let done = (step - start) as f64 * act.batch as f64;
@@ -571,7 +612,7 @@ pub fn instruction_sensitivity(
 
 #[cfg(test)]
 mod tests {
-    use super::perturb;
+    use super::{LrSchedule, perturb};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
@@ -587,5 +628,27 @@ mod tests {
         let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n).sqrt();
         assert!((mean - 1.0).abs() < 0.02, "mean {mean}");
         assert!((sd - 0.5).abs() < 0.02, "sd {sd}");
+    }
+
+    #[test]
+    fn cosine_schedule_warms_up_peaks_and_decays_to_zero() {
+        let steps = 1000;
+        let f = |s| LrSchedule::Cosine.factor(s, steps);
+        // Warm-up: 2 % of the steps (20), rising linearly to 1.
+        assert!((f(0) - 0.05).abs() < 1e-12, "{}", f(0));
+        assert!((f(9) - 0.5).abs() < 1e-12, "{}", f(9));
+        assert!((f(20) - 1.0).abs() < 1e-12, "{}", f(20));
+        // Half-way through the decay: one half; the last step: almost zero.
+        assert!((f(510) - 0.5).abs() < 1e-12, "{}", f(510));
+        assert!(f(999) < 1e-4, "{}", f(999));
+        let mut last = f(20);
+        for s in 21..steps {
+            assert!(f(s) <= last, "not decaying at {s}");
+            last = f(s);
+        }
+        // Long runs warm up over at most 200 steps; constant is constant.
+        assert!((LrSchedule::Cosine.factor(199, 100_000) - 1.0).abs() < 1e-12);
+        assert_eq!(LrSchedule::Constant.factor(0, 10), 1.0);
+        assert_eq!(LrSchedule::Constant.factor(9, 10), 1.0);
     }
 }

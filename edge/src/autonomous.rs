@@ -26,7 +26,8 @@ pub enum Blend {
     /// ACT's temporal ensembling: every chunk covering now contributes with weight
     /// `w_i = exp(−m·i)`, `i = 0` the oldest.
     Ensemble {
-        /// The decay m per chunk (ACT uses 0.01; larger trusts the newest chunks less).
+        /// The decay m per chunk (ACT uses 0.01; larger trusts the newest chunks less, negative
+        /// more).
         m: f64,
     },
     /// Only the newest chunk covering now.
@@ -287,8 +288,12 @@ impl Blender {
             }
             Blend::Ensemble { m } => {
                 let mut total = 0.0;
+                // Weights relative to the largest (the oldest chunk's for m ≥ 0, the newest's
+                // for m < 0), so that no weight overflows.
+                let n = self.chunks.iter().filter(|c| c.covers(t)).count();
+                let top = (-m * n.saturating_sub(1) as f64).max(0.0);
                 for (i, c) in self.chunks.iter().filter(|c| c.covers(t)).enumerate() {
-                    let w = (-m * i as f64).exp();
+                    let w = (-m * i as f64 - top).exp();
                     c.accumulate(t, w, out);
                     total += w;
                 }
@@ -463,6 +468,16 @@ mod tests {
         // Only the newer covers 0.2 s.
         assert!(b.reference(0.2, &mut r));
         assert!((r.angle[0] - 1.0).abs() < 1e-12);
+        // A negative m favours the newest, and a large one neither overflows nor NaNs.
+        for m in [-0.5, -2000.0] {
+            let mut b = Blender::new(Blend::Ensemble { m }, dof, 8);
+            b.push(old.clone());
+            b.push(new.clone());
+            assert!(b.reference(0.1, &mut r));
+            let w1 = (-m).exp().min(f64::MAX);
+            let expect = if w1.is_finite() { w1 / (1.0 + w1) } else { 1.0 };
+            assert!((r.angle[0] - expect).abs() < 1e-9, "m {m}: {}", r.angle[0]);
+        }
         let mut n = Blender::new(Blend::NewestWins, dof, 8);
         n.push(old);
         n.push(new);

@@ -142,8 +142,9 @@ enum Command {
         /// How overlapping chunks are blended: temporal ensembling or newest-chunk-wins.
         #[arg(long, value_enum, default_value = "ensemble")]
         blend: BlendArg,
-        /// Temporal-ensembling decay m: weight exp(−m·i), i = 0 the oldest chunk.
-        #[arg(long, default_value_t = 0.01)]
+        /// Temporal-ensembling decay m: weight exp(−m·i), i = 0 the oldest chunk (ACT's 0.01
+        /// weighs all about alike; a negative m favours the newest chunks).
+        #[arg(long, default_value_t = 0.01, allow_negative_numbers = true)]
         ensemble_m: f64,
         /// How long to wait for a brain before each trial [s].
         #[arg(long, default_value_t = 60.0)]

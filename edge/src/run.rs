@@ -64,10 +64,10 @@ impl RunConfig {
     pub fn validate(&self) -> Result<(), EdgeError> {
         self.cell.validate_cell()?;
         if let Blend::Ensemble { m } = self.blend
-            && !(m.is_finite() && m >= 0.0)
+            && !m.is_finite()
         {
             return Err(EdgeError::Config(format!(
-                "ensembling m = {m}: must be finite and ≥ 0"
+                "ensembling m = {m}: must be a finite number"
             )));
         }
         if !(self.wait_brain_s.is_finite() && self.wait_brain_s >= 0.0) {

@@ -82,5 +82,4 @@ fn a_policy_with_a_pretrained_encoder_grips_by_the_instruction() {
         g_strong > 1.5 * g_soft && g_strong - g_soft > 0.005,
         "the instruction must set the grip: soft {g_soft:.4} N·m, strong {g_strong:.4} N·m\n{out}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -137,7 +137,6 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
         "20",
     ]);
     assert!(o.status.success(), "{}", text(&o));
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -178,5 +177,4 @@ fn missing_encoder_files_and_bad_arguments_are_explained() {
     let o = brain(&["embed", "softly grasp the cup", "strongly grasp the cup"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("hashed"), "{}", text(&o));
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -168,5 +168,4 @@ fn evaluate_runs_trials_scores_them_and_writes_the_report() {
     );
     assert!(!o.status.success());
     assert!(text(&o).contains("gently pet the cup"), "{}", text(&o));
-    std::fs::remove_dir_all(&dir).ok();
 }

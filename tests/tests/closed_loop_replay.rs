@@ -81,6 +81,4 @@ fn replaying_a_demonstration_through_the_closed_loop_stacks_the_cup() {
         (g_run - g_demo).abs() < 0.2 * g_demo,
         "grip {g_run:.4} N·m in the replay, {g_demo:.4} in the demonstration"
     );
-    std::fs::remove_dir_all(&demo_dir).ok();
-    std::fs::remove_dir_all(&out).ok();
 }

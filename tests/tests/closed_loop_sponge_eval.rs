@@ -112,5 +112,4 @@ fn evaluate_runs_the_bimanual_robot_and_scores_both_grippers() {
     let o = evaluate(&brain, "cup-stacking", &model, &demos, &out2, &[]);
     assert!(!o.status.success());
     assert!(text(&o).contains("--task sponge-twisting"), "{}", text(&o));
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -296,5 +296,4 @@ fn run_follows_chunks_rejects_bad_ones_holds_when_the_brain_goes_and_resumes() {
         rows(&format!("robots/{robot}/status/mode")),
         status.len() as u64
     );
-    std::fs::remove_dir_all(&out).ok();
 }

@@ -154,5 +154,4 @@ fn histogram_figures_are_real_images_with_one_bar_per_bin_and_series() {
             assert_eq!(rows(&s, &format!("histograms/{i}/{q}/runs")), 1);
         }
     }
-    std::fs::remove_dir_all(&dir).ok();
 }

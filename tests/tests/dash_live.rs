@@ -154,5 +154,4 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
     if let Some(py) = python_summary(&rrd) {
         dash::assert_python_agrees(&s, &py);
     }
-    std::fs::remove_dir_all(&dir).ok();
 }

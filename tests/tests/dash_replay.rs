@@ -113,7 +113,6 @@ fn replay_writes_every_stream_with_timelines_and_a_blueprint() {
     let one = topic_counts(&files[0])["/follower/joint_state"];
     let n = rows(&d, "robots/cell-1/joints/joint5/angle/follower");
     assert!(n < one / 4 && n >= one / 10, "decimated {n} of {one}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -233,5 +232,4 @@ fn bad_input_gives_clear_errors() {
             && t.contains("--connect"),
         "{t}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }

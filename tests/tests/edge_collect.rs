@@ -188,7 +188,6 @@ fn six_demonstrations_stack_the_cup_with_the_paper_grip_and_open_in_external_rea
             _ => panic!("external readers failed on {}: {}", f.display(), text(&o)),
         }
     }
-    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -233,7 +232,6 @@ fn collect_publishes_the_live_streams_on_zenoh() {
         "received {received} follower joint states over Zenoh"
     );
     assert_eq!(names, 5);
-    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -284,7 +282,6 @@ fn kill_9_mid_episode_leaves_a_readable_recording() {
         joints > 500,
         "joint states recovered after kill -9: {joints}"
     );
-    std::fs::remove_dir_all(&out).ok();
 }
 
 #[test]
@@ -336,5 +333,4 @@ fn bad_input_gives_clear_errors() {
     ]);
     assert!(!o.status.success());
     assert!(text(&o).contains("bad/id"), "{}", text(&o));
-    std::fs::remove_dir_all(&out).ok();
 }
