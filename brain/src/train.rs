@@ -105,8 +105,7 @@ pub enum LrSchedule {
     /// gradients. Measured on the cup (session 10, relative actions, 3000 steps): at a
     /// constant rate the prediction at rest was biased by +0.015 rad on joint2, which
     /// integrates in closed loop (the arm drifted 0.15 rad before the reach, the open gripper
-    /// shut); with the decay the bias is 0.002 rad and the trials follow the
-    /// demonstrations' path about twice as closely.
+    /// shut); with the decay it was 0.002 rad.
     #[default]
     Cosine,
 }
