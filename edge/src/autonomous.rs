@@ -474,8 +474,8 @@ mod tests {
             b.push(old.clone());
             b.push(new.clone());
             assert!(b.reference(0.1, &mut r));
-            let w1 = (-m).exp().min(f64::MAX);
-            let expect = if w1.is_finite() { w1 / (1.0 + w1) } else { 1.0 };
+            // The newer's share: e^(−m) / (1 + e^(−m)).
+            let expect = 1.0 / (1.0 + m.exp());
             assert!((r.angle[0] - expect).abs() < 1e-9, "m {m}: {}", r.angle[0]);
         }
         let mut n = Blender::new(Blend::NewestWins, dof, 8);
