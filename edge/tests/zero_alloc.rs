@@ -3,6 +3,7 @@
 #![allow(missing_docs)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use bilat_edge::collect::gravity;
@@ -15,10 +16,18 @@ struct Counting;
 
 static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
 
+thread_local! {
+    /// Whether this thread's allocations are counted: only the test's own, not those of the
+    /// test harness's other threads (which made the count flaky: 4 in one run of 20 000 ticks).
+    static COUNTED: Cell<bool> = const { Cell::new(false) };
+}
+
 // SAFETY: forwards to the system allocator unchanged.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        if COUNTED.try_with(Cell::get).unwrap_or(false) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
@@ -33,6 +42,7 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn controller_tick_and_gravity_model_do_not_allocate() {
+    COUNTED.with(|c| c.set(true));
     let mut c = BilateralController::new(
         &BilateralConfig::default(),
         &omx::NOMINAL_INERTIA_KG_M2,
