@@ -4,6 +4,12 @@
 //! cup" on the same grasp-onset observations (`bilat-brain eval-offline`, which swaps each
 //! instruction's embedding into the same samples).
 //!
+//! 2000 training steps: the trainings are not reproducible (candle's CPU initialisation and
+//! dropout draw from an unseeded generator), and at 1000 steps with the default cosine
+//! learning rate 4 of 12 trainings on these demonstrations had not yet learned to read the
+//! instruction (strong/soft 1.0–1.4; CI failed on one, 0.0361 / 0.0361 N·m). At 2000 steps
+//! 4 of 4 had (1.96–5.4).
+//!
 //! Env: `BILAT_MINILM_DIR` (the model folder, see `brain/tests/fetch_minilm.sh`); without it
 //! the test is skipped, unless `CI` is set, where it fails.
 #![allow(missing_docs)]
@@ -59,7 +65,7 @@ fn a_policy_with_a_pretrained_encoder_grips_by_the_instruction() {
         .arg(&data)
         .arg("--out")
         .arg(&model)
-        .args(["--steps", "1000", "--eval-every", "500"])
+        .args(["--steps", "2000", "--eval-every", "1000"])
         .env("RAYON_NUM_THREADS", "1")
         .output()
         .expect("bilat-brain train");
