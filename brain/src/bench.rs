@@ -140,9 +140,9 @@ pub fn measure_torch(python: &Path, cfg: &ActConfig) -> Result<Figures, String> 
     let out = std::process::Command::new(python)
         .arg(&script)
         .arg(&cfg_path)
-        .output()
-        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+        .output();
     std::fs::remove_file(&cfg_path).ok();
+    let out = out.map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
         return Err(format!(
             "the PyTorch reference failed: {}",
@@ -174,11 +174,41 @@ pub fn default_torch_python() -> Option<PathBuf> {
     p.exists().then_some(p)
 }
 
-/// `bilat-brain bench`.
-pub fn run(paper: bool, torch: Option<PathBuf>, workers: usize) -> Result<(), BrainError> {
-    let torch = torch.or_else(default_torch_python);
+/// The median of each figure over rounds.
+fn median_figures(rounds: &[Figures]) -> Figures {
+    let m = |f: fn(&Figures) -> f64| median(rounds.iter().map(f).collect());
+    Figures {
+        infer_b1_ms: m(|f| f.infer_b1_ms),
+        infer_b8_ms: m(|f| f.infer_b8_ms),
+        train_step_ms: m(|f| f.train_step_ms),
+        train_samples_s: m(|f| f.train_samples_s),
+    }
+}
+
+/// `×median (min–max)` of per-round ratios.
+fn ratio_summary(ratios: Vec<f64>) -> String {
+    let lo = ratios.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = ratios.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if ratios.len() > 1 {
+        format!("×{:.2} ({lo:.2}–{hi:.2})", median(ratios))
+    } else {
+        format!("×{:.2}", median(ratios))
+    }
+}
+
+/// `bilat-brain bench`: `rounds` rounds per config, each ours then the reference, so that
+/// both see the same moments of a shared machine; figures are medians over rounds and each
+/// ratio is the median of the rounds' ratios, with its range.
+pub fn run(
+    paper: bool,
+    torch: Option<PathBuf>,
+    workers: usize,
+    rounds: usize,
+) -> Result<(), BrainError> {
+    let rounds = rounds.max(1);
+    let mut torch = torch.or_else(default_torch_python);
     println!(
-        "bilat-brain bench (CPU, candle, {} threads per operation, batches split over {workers} workers)",
+        "bilat-brain bench (CPU, candle, {} threads per operation, batches split over {workers} workers; {rounds} round(s) per config, ours then the reference in each)",
         candle_core::utils::get_num_threads()
     );
     let mut configs = vec![
@@ -188,40 +218,59 @@ pub fn run(paper: bool, torch: Option<PathBuf>, workers: usize) -> Result<(), Br
     if paper {
         configs.push(("paper", demo_shapes(ActConfig::paper()), 5, 3));
     }
+    let mut torch_note = None;
     for (name, cfg, infer_runs, train_steps) in configs {
         cfg.validate()?;
-        let ours = measure(&cfg, infer_runs, train_steps, workers)?;
+        let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+        for _ in 0..rounds {
+            ours.push(measure(&cfg, infer_runs, train_steps, workers)?);
+            if let Some(py) = &torch {
+                match measure_torch(py, &cfg) {
+                    Ok(t) => theirs.push(t),
+                    Err(e) => {
+                        torch_note = Some(format!("PyTorch reference not run: {e}"));
+                        torch = None;
+                    }
+                }
+            }
+        }
+        let o = median_figures(&ours);
         println!(
             "  {name:<12} {} cameras {}x{}, state {}: inference {:8.1} ms/chunk at batch 1, {:8.1} ms at batch 8; training {:7.1} ms/step = {:6.1} samples/s (batch {})",
             cfg.cameras,
             cfg.image_height,
             cfg.image_width,
             cfg.state_dim,
-            ours.infer_b1_ms,
-            ours.infer_b8_ms,
-            ours.train_step_ms,
-            ours.train_samples_s,
+            o.infer_b1_ms,
+            o.infer_b8_ms,
+            o.train_step_ms,
+            o.train_samples_s,
             cfg.batch
         );
         if let Some(mib) = peak_rss_mib() {
             println!("        peak resident memory so far: {mib:.0} MiB");
         }
-        match &torch {
-            Some(py) => match measure_torch(py, &cfg) {
-                Ok(t) => println!(
-                    "        PyTorch reference: {:8.1} / {:8.1} ms, {:6.1} samples/s — ours vs PyTorch: inference ×{:.2} (b1), ×{:.2} (b8), training ×{:.2} (>1 = we are faster)",
-                    t.infer_b1_ms,
-                    t.infer_b8_ms,
-                    t.train_samples_s,
-                    t.infer_b1_ms / ours.infer_b1_ms,
-                    t.infer_b8_ms / ours.infer_b8_ms,
-                    ours.train_samples_s / t.train_samples_s
-                ),
-                Err(e) => println!("        PyTorch reference not run: {e}"),
-            },
-            None => println!(
-                "        PyTorch reference not run: no environment (brain/bench/setup_torch.sh makes one; or pass --torch PYTHON)"
-            ),
+        if theirs.len() == ours.len() {
+            let t = median_figures(&theirs);
+            let ratio = |f: fn(&Figures, &Figures) -> f64| {
+                ratio_summary(ours.iter().zip(&theirs).map(|(o, t)| f(o, t)).collect())
+            };
+            println!(
+                "        PyTorch reference: {:8.1} / {:8.1} ms, {:6.1} samples/s — ours vs PyTorch: inference {} (b1), {} (b8), training {} (>1 = we are faster)",
+                t.infer_b1_ms,
+                t.infer_b8_ms,
+                t.train_samples_s,
+                ratio(|o, t| t.infer_b1_ms / o.infer_b1_ms),
+                ratio(|o, t| t.infer_b8_ms / o.infer_b8_ms),
+                ratio(|o, t| o.train_samples_s / t.train_samples_s),
+            );
+        } else {
+            println!(
+                "        {}",
+                torch_note.as_deref().unwrap_or(
+                    "PyTorch reference not run: no environment (brain/bench/setup_torch.sh makes one; or pass --torch PYTHON)"
+                )
+            );
         }
     }
     Ok(())
@@ -690,4 +739,27 @@ pub fn run_serve(
         std::fs::remove_dir_all(&tmp).ok();
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Figures, median_figures, ratio_summary};
+
+    #[test]
+    fn rounds_are_summarised_by_medians_and_ratio_ranges() {
+        let f = |b1: f64, b8: f64, step: f64| Figures {
+            infer_b1_ms: b1,
+            infer_b8_ms: b8,
+            train_step_ms: step,
+            train_samples_s: 8e3 / step,
+        };
+        let m = median_figures(&[f(3.0, 20.0, 100.0), f(5.0, 10.0, 80.0), f(4.0, 30.0, 200.0)]);
+        assert_eq!(
+            (m.infer_b1_ms, m.infer_b8_ms, m.train_step_ms),
+            (4.0, 20.0, 100.0)
+        );
+        assert_eq!(m.train_samples_s, 80.0);
+        assert_eq!(ratio_summary(vec![0.9, 0.5, 1.2]), "×0.90 (0.50–1.20)");
+        assert_eq!(ratio_summary(vec![0.75]), "×0.75");
+    }
 }

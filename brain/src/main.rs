@@ -184,6 +184,11 @@ enum Command {
         /// brain/bench/setup_torch.sh).
         #[arg(long)]
         torch: Option<PathBuf>,
+        /// Rounds per configuration, each ours then the reference (this machine's speed drifts
+        /// by tens of percent between seconds; the ratios are medians over rounds, with their
+        /// range).
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+        rounds: u64,
     },
     /// Serve a policy over Zenoh: observations in from `bilat/<robot>/observation`, one batched
     /// forward pass over the robots waiting, action chunks out on `bilat/<robot>/action_chunk`.
@@ -453,7 +458,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Bench { paper, torch } => Ok(bilat_brain::bench::run(paper, torch, workers)?),
+        Command::Bench {
+            paper,
+            torch,
+            rounds,
+        } => Ok(bilat_brain::bench::run(
+            paper,
+            torch,
+            workers,
+            usize::try_from(rounds).unwrap_or(usize::MAX),
+        )?),
         Command::Serve {
             model,
             robots,
