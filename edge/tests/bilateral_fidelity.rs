@@ -5,21 +5,21 @@
 use bilat_edge::collect::{CollectConfig, Task, run_episode};
 use bilat_schemas::keys::RobotId;
 
+#[path = "../../tests/tests/common/scratch.rs"]
+mod scratch;
+
 fn episode(instruction: &str, seed: u64) -> bilat_edge::collect::EpisodeOutcome {
-    let dir = std::env::temp_dir().join(format!("bilat-fidelity-{}-{seed}", std::process::id()));
+    let dir = scratch::tmp(&format!("fidelity-{seed}"));
     let mut cfg = CollectConfig::new(
         Task::CupStacking,
         instruction,
-        dir.clone(),
+        dir.to_path_buf(),
         RobotId::new("fid").expect("id"),
     );
     cfg.seed = seed;
     cfg.force = true;
-    std::fs::create_dir_all(&dir).expect("tmp dir");
     let intent = cfg.validate().expect("valid");
-    let o = run_episode(&cfg, intent, 0, None, &|_, _, _| {}).expect("episode runs");
-    std::fs::remove_dir_all(&dir).ok();
-    o
+    run_episode(&cfg, intent, 0, None, &|_, _, _| {}).expect("episode runs")
 }
 
 #[test]

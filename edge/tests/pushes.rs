@@ -12,6 +12,9 @@ use bilat_schemas::episode::read_messages;
 use bilat_schemas::keys::{RobotId, Stream};
 use bilat_schemas::msg::JointState;
 
+#[path = "../../tests/tests/common/scratch.rs"]
+mod scratch;
+
 fn episode(dir: &Path, push_rad_s2: f64) -> (EpisodeOutcome, Vec<Vec<f64>>) {
     let mut cfg = CollectConfig::new(
         Task::CupStacking,
@@ -38,7 +41,7 @@ fn episode(dir: &Path, push_rad_s2: f64) -> (EpisodeOutcome, Vec<Vec<f64>>) {
 
 #[test]
 fn pushed_demonstrations_leave_the_path_recover_and_grip_alike() {
-    let base = std::env::temp_dir().join(format!("bilat-pushes-{}", std::process::id()));
+    let base = scratch::tmp("pushes");
     let (plain_dir, pushed_dir) = (base.join("plain"), base.join("pushed"));
     for d in [&plain_dir, &pushed_dir] {
         std::fs::create_dir_all(d).expect("tmp dir");
@@ -81,7 +84,6 @@ fn pushed_demonstrations_leave_the_path_recover_and_grip_alike() {
         pushed.fidelity.grasp_torque_nm,
     );
     assert!((a - b).abs() < 0.1 * a, "grip torque {a} vs {b} N·m");
-    std::fs::remove_dir_all(&base).ok();
 }
 
 #[test]

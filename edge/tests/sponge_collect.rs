@@ -15,6 +15,9 @@ use bilat_schemas::keys::{RobotId, Stream};
 use bilat_schemas::msg::JointState;
 use bilat_schemas::robot::RobotSpec;
 
+#[path = "../../tests/tests/common/scratch.rs"]
+mod scratch;
+
 /// The paper's grasp-phase bands (Table II setting): (angle [rad], torque [N·m]).
 const SOFT: ((f64, f64), (f64, f64)) = ((3.0, 3.25), (0.0, 0.10));
 const STRONG: ((f64, f64), (f64, f64)) = ((3.25, 3.5), (0.10, 0.30));
@@ -82,8 +85,7 @@ fn in_band(files: &[PathBuf], band: ((f64, f64), (f64, f64))) -> (f64, f64, usiz
 
 #[test]
 fn soft_and_strong_demonstrations_succeed_in_the_paper_bands() {
-    let dir = std::env::temp_dir().join(format!("bilat-sponge-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let dir = scratch::tmp("sponge");
     let mut mean_angle = Vec::new();
     for (instruction, band) in [
         ("softly twist the sponge", SOFT),
@@ -131,13 +133,11 @@ fn soft_and_strong_demonstrations_succeed_in_the_paper_bands() {
         mean_angle[0],
         mean_angle[1]
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
 fn a_sponge_recording_has_the_bimanual_shape_and_inspects() {
-    let dir = std::env::temp_dir().join(format!("bilat-sponge-shape-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let dir = scratch::tmp("sponge-shape");
     let (o, path) = collect("strongly twist the sponge", 1..2, &dir).remove(0);
     let spec = RobotSpec::alpha_alpha();
     // Every tick of both roles carries the 14 joints of the spec with (θ, θ̇, τ).
@@ -185,5 +185,4 @@ fn a_sponge_recording_has_the_bimanual_shape_and_inspects() {
         text.contains("alpha-alpha") && text.contains("twist"),
         "{text}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -6,6 +6,9 @@ use std::process::{Command, Output};
 
 pub mod eval;
 pub mod replay;
+mod scratch;
+
+pub use scratch::tmp;
 
 /// A release binary of the workspace, built if missing or stale (integration tests of another
 /// package do not build it). Builds every binary of the workspace at once, as `cargo build
@@ -40,56 +43,6 @@ pub fn collect(task: &str, instruction: &str, episodes: u32, seed: u64, out: &Pa
         .expect("bilat-edge collect");
     assert!(o.status.success(), "{}", text(&o));
     o
-}
-
-/// Set to keep the black-box tests' scratch folders (e.g. to look at a failed test's MCAPs).
-pub const KEEP_ENV: &str = "BILAT_KEEP_TEST_DIRS";
-
-/// A fresh temporary folder, removed when dropped — also when the test fails, unless
-/// [`KEEP_ENV`] is set (a failing test then says where its files are).
-pub struct Scratch(PathBuf);
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Scratch {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<std::ffi::OsStr> for Scratch {
-    fn as_ref(&self) -> &std::ffi::OsStr {
-        self.0.as_os_str()
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        if std::env::var_os(KEEP_ENV).is_some() {
-            eprintln!("kept {} ({KEEP_ENV} is set)", self.0.display());
-        } else {
-            if std::thread::panicking() {
-                eprintln!(
-                    "removing {} (set {KEEP_ENV}=1 to keep a failed test's files)",
-                    self.0.display()
-                );
-            }
-            std::fs::remove_dir_all(&self.0).ok();
-        }
-    }
-}
-
-/// A fresh temporary folder (see [`Scratch`]).
-pub fn tmp(name: &str) -> Scratch {
-    let d = std::env::temp_dir().join(format!("bilat-bb-{name}-{}", std::process::id()));
-    std::fs::remove_dir_all(&d).ok();
-    std::fs::create_dir_all(&d).expect("tmp dir");
-    Scratch(d)
 }
 
 /// stdout and stderr together.
