@@ -109,7 +109,7 @@ pub fn measure(
     let mut times = Vec::new();
     for k in 0..=train_steps {
         let t = Instant::now();
-        let (_, grads) = model.loss_and_grads(&x, true, &vars, workers)?;
+        let (_, grads) = model.loss_and_grads(&x, true, &vars, workers, k as u64)?;
         opt.step(&grads)?;
         if k > 0 {
             times.push(t.elapsed().as_secs_f64() * 1e3);

@@ -108,7 +108,8 @@ enum Command {
         /// Disable DABI (use one downsampled sequence per demonstration).
         #[arg(long)]
         no_dabi: bool,
-        /// Seed.
+        /// Seed of the initial weights, the batches and the training noise (dropout, the CVAE's
+        /// sampling): the same seed, data and flags give the same weights on this machine.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Initialise the ResNet-18 backbone (paper config) from a torchvision/timm safetensors file.

@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -31,7 +31,8 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Validation samples per evaluation (a fixed, evenly spaced subset). Default 128.
     pub eval_samples: usize,
-    /// Seed of batch sampling and initialisation. Default 0.
+    /// Seed of the initial weights ([`crate::act::rng::seeded_var_builder`]), the batches and
+    /// the training noise (dropout, the CVAE's sampling). Default 0.
     pub seed: u64,
     /// Resume from the checkpoint in the output folder, if there is one. Default false.
     pub resume: bool,
@@ -427,7 +428,7 @@ pub fn train(
         (p.model, p.varmap, p.meta.step)
     } else {
         let varmap = VarMap::new();
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let vb = crate::act::rng::seeded_var_builder(&varmap, cfg.seed, DType::F32, &device);
         let model = Act::new(&act, vb)?;
         if let Some(path) = &cfg.backbone_weights {
             if act.backbone != crate::act::Backbone::ResNet18 {
@@ -510,7 +511,8 @@ pub fn train(
             }
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
-        let (loss, grads) = model.loss_and_grads(&batch, true, &vars, cfg.workers)?;
+        let stream = crate::act::rng::mix(cfg.seed, step);
+        let (loss, grads) = model.loss_and_grads(&batch, true, &vars, cfg.workers, stream)?;
         opt.set_learning_rate(act.lr * cfg.lr_schedule.factor(step, cfg.steps));
         opt.step(&grads)?;
         step += 1;

@@ -4,8 +4,8 @@
 //! cup" on the same grasp-onset observations (`bilat-brain eval-offline`, which swaps each
 //! instruction's embedding into the same samples).
 //!
-//! 2000 training steps: the trainings are not reproducible (candle's CPU initialisation and
-//! dropout draw from an unseeded generator), and at 1000 steps with the default cosine
+//! 2000 training steps: before trainings were seeded (`act::rng`; candle's CPU initialisation
+//! and dropout drew from an unseeded generator), at 1000 steps with the default cosine
 //! learning rate 4 of 12 trainings on these demonstrations had not yet learned to read the
 //! instruction (strong/soft 1.0–1.4; CI failed on one, 0.0361 / 0.0361 N·m). At 2000 steps
 //! 4 of 4 had (1.96–5.4).

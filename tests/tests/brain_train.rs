@@ -122,21 +122,31 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
             && t.contains("strongly grasp the cup"),
         "{t}"
     );
-    // Bi-ACT trains too.
-    let o = brain(&[
-        "train",
-        "--data",
-        d,
-        "--encoder",
-        "none",
-        "--out",
-        dir.join("biact").to_str().expect("utf8"),
-        "--steps",
-        "20",
-        "--eval-every",
-        "20",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
+    // Bi-ACT trains too, and a training is reproducible: the same seed gives the same
+    // weights byte for byte, another seed others.
+    let biact = |name: &str, seed: &str| {
+        let out = dir.join(name);
+        let o = brain(&[
+            "train",
+            "--data",
+            d,
+            "--encoder",
+            "none",
+            "--out",
+            out.to_str().expect("utf8"),
+            "--steps",
+            "20",
+            "--eval-every",
+            "20",
+            "--seed",
+            seed,
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        std::fs::read(out.join("model.safetensors")).expect("weights")
+    };
+    let first = biact("biact", "3");
+    assert!(first == biact("biact-again", "3"), "seed 3 twice");
+    assert!(first != biact("biact-other", "4"), "seeds 3 and 4");
 }
 
 #[test]

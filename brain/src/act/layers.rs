@@ -120,7 +120,7 @@ impl GroupNorm {
 /// Dropout that is active only when `train` is true and `p > 0`.
 pub fn dropout(x: &Tensor, p: f32, train: bool) -> candle_core::Result<Tensor> {
     if train && p > 0.0 {
-        ops::dropout(x, p)
+        x * super::rng::dropout_mask(x.shape(), p, x.device())?
     } else {
         Ok(x.clone())
     }

@@ -32,6 +32,7 @@ mod layers;
 mod model;
 mod ops;
 mod parallel;
+pub mod rng;
 mod transformer;
 
 #[cfg(test)]

@@ -389,7 +389,7 @@ impl Act {
                 (&mu + (&logvar * 0.5)?.exp()?.mul(eps)?)?
             }
             None if train => {
-                let eps = mu.randn_like(0.0, 1.0)?;
+                let eps = super::rng::randn(mu.shape(), mu.device())?;
                 (&mu + (&logvar * 0.5)?.exp()?.mul(&eps)?)?
             }
             None => mu.clone(),

@@ -116,13 +116,16 @@ impl Act {
 
     /// The training (`train`) or validation loss of `batch` and the gradients of `vars`,
     /// with the batch split over up to `workers` threads (each part's forward and backward
-    /// pass on its own thread). The gradients are those of the whole batch's loss.
+    /// pass on its own thread). The gradients are those of the whole batch's loss. `stream`
+    /// seeds the step's training noise (dropout, the CVAE's sampling): each part draws from
+    /// `stream` mixed with its first sample's index, whatever thread runs it.
     pub fn loss_and_grads(
         &self,
         batch: &Batch,
         train: bool,
         vars: &[Var],
         workers: usize,
+        stream: u64,
     ) -> Result<(PartsLoss, GradStore), BrainError> {
         let b = batch.state.dim(0)?;
         let scale = LossScale {
@@ -131,6 +134,7 @@ impl Act {
         };
         let ranges = split(b, workers);
         let parts = run_parts(&ranges, |start, len| {
+            super::rng::seed_thread(super::rng::mix(stream, start as u64));
             let p = part(batch, start, len)?;
             let loss = self.loss_scaled(&p, train, None, Some(scale))?;
             let grads = loss.total.backward()?;

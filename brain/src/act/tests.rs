@@ -714,7 +714,7 @@ fn parts_loss_and_gradients_equal_one_pass() {
     x.action_pad = Tensor::from_vec(pad, (5, cfg.chunk), &Device::Cpu).unwrap();
     let whole = act.loss(&x, false).unwrap();
     let g_whole = whole.total.backward().unwrap();
-    let (parts, g_parts) = act.loss_and_grads(&x, false, &vars, 2).unwrap();
+    let (parts, g_parts) = act.loss_and_grads(&x, false, &vars, 2, 0).unwrap();
     assert!(
         (whole.l1 - parts.l1).abs() < 1e-5,
         "{} vs {}",
@@ -748,4 +748,78 @@ fn parts_loss_and_gradients_equal_one_pass() {
             "gradient differs by {diff} (largest element {scale})"
         );
     }
+}
+
+/// The same seeds give the same initial weights and the same training step (dropout and the
+/// CVAE's sampling included); another seed gives others.
+#[test]
+fn seeded_initialisation_and_training_noise_are_reproducible() {
+    let cfg = tiny(8);
+    let seeded = |seed: u64| {
+        let varmap = VarMap::new();
+        let vb = rng::seeded_var_builder(&varmap, seed, DType::F32, &Device::Cpu);
+        let act = Act::new(&cfg, vb).unwrap();
+        let vars: Vec<(String, candle_core::Var)> = trainable_vars(&varmap);
+        (act, vars)
+    };
+    let weights = |vars: &[(String, candle_core::Var)]| -> Vec<(String, Vec<f32>)> {
+        vars.iter()
+            .map(|(n, v)| {
+                (
+                    n.clone(),
+                    v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+                )
+            })
+            .collect()
+    };
+    let (a, va) = seeded(7);
+    let (b, vb) = seeded(7);
+    let (_, vc) = seeded(8);
+    assert_eq!(weights(&va), weights(&vb), "seed 7 twice");
+    assert_ne!(weights(&va), weights(&vc), "seeds 7 and 8");
+    // The initial distributions are the hints': a linear layer's weight Kaiming-normal (std
+    // √(2 / fan_in)), its bias uniform within ±1/√fan_in.
+    let get = |name: &str| weights(&va).into_iter().find(|(n, _)| n == name).unwrap().1;
+    let w = get("action_head.weight");
+    let std = (w.iter().map(|x| x * x).sum::<f32>() / w.len() as f32).sqrt();
+    let want = (2.0 / cfg.hidden as f32).sqrt();
+    assert!(
+        (std / want - 1.0).abs() < 0.25,
+        "weight std {std}, want {want}"
+    );
+    let bound = 1.0 / (cfg.hidden as f32).sqrt();
+    let bias = get("action_head.bias");
+    assert!(
+        bias.iter().all(|b| b.abs() <= bound),
+        "{bias:?} within ±{bound}"
+    );
+    assert!(
+        bias.iter().any(|b| b.abs() > 0.3 * bound),
+        "{bias:?} spread"
+    );
+
+    let x = batch_of(&cfg, 5);
+    let grads = |act: &Act, vars: &[(String, candle_core::Var)], workers, stream| {
+        let v: Vec<candle_core::Var> = vars.iter().map(|(_, v)| v.clone()).collect();
+        let (loss, g) = act.loss_and_grads(&x, true, &v, workers, stream).unwrap();
+        let flat: Vec<Vec<f32>> = v
+            .iter()
+            .map(|v| {
+                g.get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap()
+            })
+            .collect();
+        (loss.l1, flat)
+    };
+    let first = grads(&a, &va, 2, 11);
+    assert_eq!(first, grads(&b, &vb, 2, 11), "same weights, same stream");
+    assert_ne!(
+        first,
+        grads(&a, &va, 2, 12),
+        "another stream draws other noise"
+    );
 }
