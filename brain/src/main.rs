@@ -188,8 +188,8 @@ enum Command {
         /// Rounds per configuration, each ours then the reference (this machine's speed drifts
         /// by tens of percent between seconds; the ratios are medians over rounds, with their
         /// range).
-        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
-        rounds: u64,
+        #[arg(long, default_value_t = 3, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+        rounds: usize,
     },
     /// Serve a policy over Zenoh: observations in from `bilat/<robot>/observation`, one batched
     /// forward pass over the robots waiting, action chunks out on `bilat/<robot>/action_chunk`.
@@ -463,12 +463,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             paper,
             torch,
             rounds,
-        } => Ok(bilat_brain::bench::run(
-            paper,
-            torch,
-            workers,
-            usize::try_from(rounds).unwrap_or(usize::MAX),
-        )?),
+        } => Ok(bilat_brain::bench::run(paper, torch, workers, rounds)?),
         Command::Serve {
             model,
             robots,

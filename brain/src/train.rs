@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::BrainError;
+use crate::act::rng::standard_normal;
 use crate::act::{Act, ActConfig, Batch};
 use crate::checkpoint::{self, CheckpointMeta, FORMAT_VERSION};
 use crate::dataset::{Dataset, Sample};
@@ -137,15 +138,8 @@ fn perturb(values: &mut [f32], sigma: f32, rng: &mut impl rand::Rng) {
         return;
     }
     for v in values {
-        *v += sigma * standard_normal(rng);
+        *v += sigma * standard_normal(rng) as f32;
     }
-}
-
-/// One draw of N(0, 1) (Box–Muller).
-fn standard_normal(rng: &mut impl rand::Rng) -> f32 {
-    let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
-    let u2: f32 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
 }
 
 /// What one step or evaluation reports to the caller (progress bars, logs).
@@ -505,7 +499,7 @@ pub fn train(
             perturb(&mut s.state[2 * dof..], cfg.torque_noise, &mut rng);
             if cfg.angle_noise_rad > 0.0 {
                 for i in 0..dof {
-                    let e = cfg.angle_noise_rad * standard_normal(&mut rng);
+                    let e = cfg.angle_noise_rad * standard_normal(&mut rng) as f32;
                     s.shift_state(&ds.norm, i, e);
                 }
             }

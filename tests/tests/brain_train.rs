@@ -16,6 +16,23 @@ fn brain(args: &[&str]) -> Output {
         .expect("bilat-brain")
 }
 
+/// `bilat-brain train --data <data> --encoder <encoder> --out <out> --steps <steps> <extra…>`.
+fn train(data: &str, encoder: &str, out: &str, steps: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--data",
+        data,
+        "--encoder",
+        encoder,
+        "--out",
+        out,
+        "--steps",
+        steps,
+    ];
+    args.extend_from_slice(extra);
+    brain(&args)
+}
+
 fn collect(out: &Path) {
     for (instruction, seed) in [("softly grasp the cup", 1), ("strongly grasp the cup", 11)] {
         common::collect("cup-stacking", instruction, 2, seed, out);
@@ -53,21 +70,13 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
     let model = dir.join("model");
     let d = data.to_str().expect("utf8");
     let m = model.to_str().expect("utf8");
-    let o = brain(&[
-        "train",
-        "--data",
+    let o = train(
         d,
-        "--encoder",
         "hashed",
-        "--out",
         m,
-        "--steps",
         "120",
-        "--eval-every",
-        "60",
-        "--checkpoint-every",
-        "60",
-    ]);
+        &["--eval-every", "60", "--checkpoint-every", "60"],
+    );
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("broken.mcap"), "the bad file is named: {t}");
@@ -81,36 +90,12 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
         assert!(model.join(f).exists(), "{f}");
     }
     // Resume continues from step 120.
-    let o = brain(&[
-        "train",
-        "--data",
-        d,
-        "--encoder",
-        "hashed",
-        "--out",
-        m,
-        "--steps",
-        "140",
-        "--eval-every",
-        "20",
-        "--resume",
-    ]);
+    let o = train(d, "hashed", m, "140", &["--eval-every", "20", "--resume"]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("after 140 steps"), "{t}");
     // Resuming with another encoder is refused.
-    let o = brain(&[
-        "train",
-        "--data",
-        d,
-        "--encoder",
-        "none",
-        "--out",
-        m,
-        "--steps",
-        "150",
-        "--resume",
-    ]);
+    let o = train(d, "none", m, "150", &["--resume"]);
     assert!(!o.status.success());
     // Offline evaluation.
     let o = brain(&["eval-offline", "--model", m, "--data", d]);
@@ -126,21 +111,13 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
     // weights byte for byte, another seed others.
     let biact = |name: &str, seed: &str| {
         let out = dir.join(name);
-        let o = brain(&[
-            "train",
-            "--data",
+        let o = train(
             d,
-            "--encoder",
             "none",
-            "--out",
             out.to_str().expect("utf8"),
-            "--steps",
             "20",
-            "--eval-every",
-            "20",
-            "--seed",
-            seed,
-        ]);
+            &["--eval-every", "20", "--seed", seed],
+        );
         assert!(o.status.success(), "{}", text(&o));
         std::fs::read(out.join("model.safetensors")).expect("weights")
     };

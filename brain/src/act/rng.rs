@@ -47,7 +47,7 @@ fn with_stream<T>(f: impl FnOnce(&mut ChaCha8Rng) -> T) -> T {
 }
 
 /// One N(0, 1) draw (Box–Muller).
-fn normal(rng: &mut impl Rng) -> f64 {
+pub fn standard_normal(rng: &mut impl Rng) -> f64 {
     let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
@@ -55,7 +55,11 @@ fn normal(rng: &mut impl Rng) -> f64 {
 
 /// `shape` values N(0, 1) from this thread's stream.
 pub fn randn(shape: &Shape, dev: &Device) -> candle_core::Result<Tensor> {
-    let v: Vec<f32> = with_stream(|r| (0..shape.elem_count()).map(|_| normal(r) as f32).collect());
+    let v: Vec<f32> = with_stream(|r| {
+        (0..shape.elem_count())
+            .map(|_| standard_normal(r) as f32)
+            .collect()
+    });
     Tensor::from_vec(v, shape, dev)
 }
 
@@ -78,7 +82,9 @@ fn initial(init: Init, shape: &Shape, rng: &mut ChaCha8Rng) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(lo..up) as f32).collect()
     };
     let gaussian = |rng: &mut ChaCha8Rng, mean: f64, std: f64| -> Vec<f32> {
-        (0..n).map(|_| (mean + std * normal(rng)) as f32).collect()
+        (0..n)
+            .map(|_| (mean + std * standard_normal(rng)) as f32)
+            .collect()
     };
     match init {
         Init::Const(c) => vec![c as f32; n],
