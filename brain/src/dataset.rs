@@ -66,6 +66,9 @@ pub struct DatasetConfig {
     pub relative_actions: bool,
     /// With `relative_actions`: whether the velocities and the grippers are relative too.
     pub relative_scope: RelativeScope,
+    /// The cameras the policy sees, by name, in this order: `None` = every recorded camera;
+    /// empty = none (a state-only policy). Default `None`.
+    pub cameras: Option<Vec<String>>,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -106,6 +109,7 @@ impl Default for DatasetConfig {
             std_floor: 0.01,
             relative_actions: true,
             relative_scope: RelativeScope::default(),
+            cameras: None,
         }
     }
 }
@@ -205,6 +209,32 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// Keeps only the cameras `names`, in that order (empty: no images, the frame count
+    /// stays). The error names the missing camera and the recorded ones.
+    pub fn select_cameras(&mut self, names: &[String]) -> Result<(), BrainError> {
+        let index: Vec<usize> = names
+            .iter()
+            .map(|n| {
+                self.cameras.iter().position(|c| c == n).ok_or_else(|| {
+                    BrainError::Dataset(format!(
+                        "{}: no camera {n:?} recorded (it has {})",
+                        self.path.display(),
+                        self.cameras.join(", ")
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        let plane = self.width * self.height * 3;
+        for frame in &mut self.frames {
+            *frame = index
+                .iter()
+                .flat_map(|&c| frame[c * plane..(c + 1) * plane].iter().copied())
+                .collect();
+        }
+        self.cameras = names.to_vec();
+        Ok(())
+    }
+
     /// Values per state vector (3 × joints).
     pub fn state_dim(&self) -> usize {
         self.spec.state_dim()
@@ -452,7 +482,13 @@ impl Dataset {
         let mut held_out = Vec::new();
         let mut skipped = Vec::new();
         for (f, is_val) in files {
-            let result = load_episode(&f).and_then(|e| match episodes.first() {
+            let selected = load_episode(&f).and_then(|mut e| {
+                if let Some(names) = &config.cameras {
+                    e.select_cameras(names)?;
+                }
+                Ok(e)
+            });
+            let result = selected.and_then(|e| match episodes.first() {
                 Some(first) if first.spec != e.spec || first.cameras != e.cameras || (first.width, first.height) != (e.width, e.height) => {
                     Err(BrainError::Dataset(format!(
                         "{}: robot {} with cameras {:?} at {}x{} differs from {} ({} with {:?} at {}x{})",

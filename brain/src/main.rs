@@ -164,6 +164,11 @@ enum Command {
         /// last step (removes the drift that a constant rate's noisy last steps leave)
         #[arg(long, value_enum, default_value_t = LrSchedule::default())]
         lr_schedule: LrSchedule,
+        /// The cameras the policy sees, by name, comma-separated (e.g. `overhead,gripper`), or
+        /// `none` for a state-only policy (no image backbone; trains several times faster).
+        /// Default: every recorded camera. Serving picks these from the edge's observations
+        #[arg(long, value_name = "NAMES", value_parser = parse_cameras)]
+        cameras: Option<CameraList>,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -256,6 +261,29 @@ enum Command {
     },
 }
 
+/// `train --cameras`: camera names, or none.
+#[derive(Debug, Clone)]
+struct CameraList(Vec<String>);
+
+fn parse_cameras(s: &str) -> Result<CameraList, String> {
+    if s.trim() == "none" {
+        return Ok(CameraList(Vec::new()));
+    }
+    let names: Vec<String> = s.split(',').map(|n| n.trim().to_owned()).collect();
+    if names.iter().any(String::is_empty) {
+        return Err(format!(
+            "{s:?}: give camera names separated by commas (e.g. overhead,gripper), or none"
+        ));
+    }
+    if let Some(n) = names
+        .iter()
+        .find(|n| names.iter().filter(|m| m == n).count() > 1)
+    {
+        return Err(format!("camera {n:?} is named twice"));
+    }
+    Ok(CameraList(names))
+}
+
 /// candle asks for the thread count on every parallel operation, and without
 /// `RAYON_NUM_THREADS` that reads cgroup files each time (measured: about a third of the time
 /// of an inference at batch 1). Pin it once, unless the user set it: to 1, because the
@@ -327,6 +355,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             absolute_actions,
             absolute_velocities,
             absolute_grippers,
+            cameras,
             velocity_noise,
             torque_noise,
             angle_noise,
@@ -365,6 +394,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     velocities: !absolute_velocities,
                     grippers: !absolute_grippers,
                 },
+                cameras: cameras.map(|c| c.0),
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;
@@ -626,7 +656,11 @@ fn serve(
         model.encoder().name,
         model.encoder().dim,
         model.meta().spec.model,
-        model.meta().cameras.join(", "),
+        if model.meta().cameras.is_empty() {
+            "none (state only)".to_owned()
+        } else {
+            model.meta().cameras.join(", ")
+        },
         opts.robots,
         bilat_schemas::keys::brain_liveliness(&opts.brain_id),
         if net.is_default() {

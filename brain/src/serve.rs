@@ -282,23 +282,20 @@ impl ObservationCheck {
         }
         let state_raw = state.clone();
         self.norm.normalize_state(&mut state);
-        if obs.images.len() != self.cameras.len() {
-            return Err(format!(
-                "{} images, the policy takes {} ({})",
-                obs.images.len(),
-                self.cameras.len(),
-                self.cameras.join(", ")
-            ));
-        }
         let (h, w) = (self.height, self.width);
         let mut images = vec![0.0_f32; self.cameras.len() * 3 * h * w];
-        for (c, (img, name)) in obs.images.iter().zip(&self.cameras).enumerate() {
-            if img.header.frame_id != *name {
+        for (c, name) in self.cameras.iter().enumerate() {
+            // By name: the policy may see fewer cameras than the edge sends (`train --cameras`).
+            let Some(img) = obs.images.iter().find(|i| i.header.frame_id == *name) else {
                 return Err(format!(
-                    "image {c} is from camera {:?}, the policy expects {name:?} there",
-                    img.header.frame_id
+                    "no image from camera {name:?}, which the policy takes (the observation has {})",
+                    obs.images
+                        .iter()
+                        .map(|i| format!("{:?}", i.header.frame_id))
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ));
-            }
+            };
             if img.encoding != "rgb8" {
                 return Err(format!(
                     "camera {name}: encoding {:?}, the policy takes rgb8",
@@ -978,6 +975,11 @@ mod tests {
     const HW: usize = 16;
 
     fn tiny_checkpoint(name: &str, encoder: EncoderKind) -> PathBuf {
+        tiny_checkpoint_seeing(name, encoder, &CAMS)
+    }
+
+    /// A tiny policy that sees only `cameras` (the observations carry [`CAMS`]).
+    fn tiny_checkpoint_seeing(name: &str, encoder: EncoderKind, cameras: &[&str]) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("bilat-serve-{name}-{}", std::process::id()));
         std::fs::remove_dir_all(&dir).ok();
         let spec = RobotSpec::open_manipulator_x();
@@ -998,7 +1000,7 @@ mod tests {
             },
             image_height: HW,
             image_width: HW,
-            cameras: CAMS.len(),
+            cameras: cameras.len(),
             state_dim: d,
             action_dim: d,
             language_dim: identity.dim,
@@ -1018,7 +1020,7 @@ mod tests {
             },
             encoder: identity,
             spec,
-            cameras: CAMS.iter().map(|s| (*s).to_owned()).collect(),
+            cameras: cameras.iter().map(|s| (*s).to_owned()).collect(),
             instructions: vec!["softly grasp the cup".into()],
             dataset: DatasetConfig::default(),
             step: 1,
@@ -1143,6 +1145,30 @@ mod tests {
     }
 
     #[test]
+    fn a_policy_seeing_fewer_cameras_takes_them_by_name() {
+        let all_dir = tiny_checkpoint("cams-all", EncoderKind::None);
+        let all = model(&all_dir);
+        let plane = 3 * HW * HW;
+        let full = prepared(&all, "cell-1", 5, "x");
+        for (name, cameras) in [("cams-side", vec!["side"]), ("cams-none", vec![])] {
+            let dir = tiny_checkpoint_seeing(name, EncoderKind::None, &cameras);
+            let mut m = model(&dir);
+            let p = prepared(&m, "cell-1", 5, "x");
+            let want: &[f32] = if cameras.is_empty() {
+                &[]
+            } else {
+                &full.images[plane..2 * plane]
+            };
+            assert_eq!(p.images, want, "{name}");
+            let out = m.infer(std::slice::from_ref(&p)).unwrap();
+            assert_eq!(out.chunks.len(), 1, "{name}");
+            assert!(out.chunks[0].1.angle.iter().all(|x| x.is_finite()));
+            std::fs::remove_dir_all(&dir).ok();
+        }
+        std::fs::remove_dir_all(&all_dir).ok();
+    }
+
+    #[test]
     fn the_chunk_is_denormalised_and_split_by_joint() {
         let dir = tiny_checkpoint("denorm", EncoderKind::None);
         let mut m = model(&dir);
@@ -1248,6 +1274,14 @@ mod tests {
             reason("bilat/cell-1/action_chunk", &bytes).contains("not bilat/<robot>/observation")
         );
         assert!(reason("bilat/cell-2/observation", &bytes).contains("frame_id"));
+        // Cameras are found by name, in any order.
+        let mut swapped = good.clone();
+        swapped.images.swap(0, 1);
+        let prepared = check
+            .prepare_bytes(key, &cdr::encode(&swapped).unwrap(), Instant::now())
+            .unwrap();
+        let original = check.prepare_bytes(key, &bytes, Instant::now()).unwrap();
+        assert_eq!(prepared.images, original.images);
         let cases: Vec<(&str, Mutation)> = vec![
             (
                 "robot model",
@@ -1265,12 +1299,15 @@ mod tests {
                 Box::new(|o| o.follower.velocity[2] = f64::NAN),
             ),
             (
-                "1 images",
+                "no image from camera \"side\"",
                 Box::new(|o| {
                     o.images.pop();
                 }),
             ),
-            ("camera \"side\"", Box::new(|o| o.images.swap(0, 1))),
+            (
+                "no image from camera \"overhead\"",
+                Box::new(|o| o.images[0].header.frame_id = "gripper".into()),
+            ),
             (
                 "encoding",
                 Box::new(|o| o.images[1].encoding = "bgr8".into()),

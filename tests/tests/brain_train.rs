@@ -124,6 +124,44 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
     let first = biact("biact", "3");
     assert!(first == biact("biact-again", "3"), "seed 3 twice");
     assert!(first != biact("biact-other", "4"), "seeds 3 and 4");
+    // A policy can see some of the cameras or none; the checkpoint names them, and offline
+    // evaluation picks the same ones from the recordings.
+    for (name, cameras, want) in [
+        ("one-camera", "gripper", r#""cameras":["gripper"]"#),
+        ("state-only", "none", r#""cameras":[]"#),
+    ] {
+        let out = dir.join(name);
+        let m = out.to_str().expect("utf8");
+        let o = train(
+            d,
+            "hashed",
+            m,
+            "20",
+            &["--eval-every", "20", "--cameras", cameras],
+        );
+        assert!(o.status.success(), "{}", text(&o));
+        let meta = std::fs::read_to_string(out.join("checkpoint.json")).expect("meta");
+        assert!(
+            meta.replace([' ', '\n'], "").contains(want),
+            "{name}: {meta}"
+        );
+        let o = brain(&["eval-offline", "--model", m, "--data", d]);
+        assert!(o.status.success(), "{name}: {}", text(&o));
+    }
+    // A camera the recordings lack is named, with the ones they have.
+    let o = train(
+        d,
+        "hashed",
+        dir.join("no-such-camera").to_str().expect("utf8"),
+        "20",
+        &["--cameras", "overhead,wrist"],
+    );
+    let t = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        t.contains("\"wrist\"") && t.contains("overhead, side, gripper"),
+        "{t}"
+    );
 }
 
 #[test]

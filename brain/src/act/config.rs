@@ -77,7 +77,8 @@ pub struct ActConfig {
     pub image_height: usize,
     /// Camera image width in pixels.
     pub image_width: usize,
-    /// Number of cameras (from the data).
+    /// Number of cameras (from the data, or the cameras chosen with `train --cameras`).
+    /// 0 is a state-only policy: no image backbone, no image tokens.
     pub cameras: usize,
     /// Size of the follower state vector S (from the data).
     pub state_dim: usize,
@@ -225,13 +226,12 @@ impl ActConfig {
             ("batch", self.batch),
             ("image_height", self.image_height),
             ("image_width", self.image_width),
-            ("cameras", self.cameras),
             ("state_dim", self.state_dim),
             ("action_dim", self.action_dim),
         ] {
             if v == 0 {
                 return bad(format!(
-                    "`{name}` must be at least 1 (cameras, state_dim and action_dim come from the data)"
+                    "`{name}` must be at least 1 (state_dim and action_dim come from the data)"
                 ));
             }
         }

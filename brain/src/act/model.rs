@@ -103,9 +103,8 @@ pub fn rms_normalised(x: &Tensor) -> candle_core::Result<Tensor> {
 #[derive(Debug, Clone)]
 pub struct Act {
     cfg: ActConfig,
-    backbone: ImageBackbone,
-    img_proj: Conv2d,
-    camera_embed: Tensor,
+    /// `None` for a state-only policy (`cameras = 0`).
+    vision: Option<Vision>,
     state_proj: Linear,
     language_proj: Option<Linear>,
     latent_proj: Linear,
@@ -121,6 +120,14 @@ pub struct Act {
     cvae_pos: Tensor,
     cvae_encoder: Encoder,
     cvae_out: Linear,
+}
+
+/// The image path: backbone, projection to the hidden size, per-camera embedding.
+#[derive(Debug, Clone)]
+struct Vision {
+    backbone: ImageBackbone,
+    img_proj: Conv2d,
+    camera_embed: Tensor,
 }
 
 fn shape_err(what: &str, want: &str, got: &Tensor) -> BrainError {
@@ -162,20 +169,27 @@ impl Act {
         } else {
             None
         };
+        let vision = if cfg.cameras > 0 {
+            Some(Vision {
+                backbone: ImageBackbone::new(&cfg.backbone, vb.pp("backbone"))?,
+                img_proj: candle_nn::conv2d(
+                    cfg.backbone.feature_channels(),
+                    d,
+                    1,
+                    candle_nn::Conv2dConfig::default(),
+                    vb.pp("encoder_img_feat_input_proj"),
+                )?,
+                camera_embed: vb.get_with_hints(
+                    (cfg.cameras, 1, d),
+                    "encoder_camera_embed",
+                    embedding,
+                )?,
+            })
+        } else {
+            None
+        };
         Ok(Self {
-            backbone: ImageBackbone::new(&cfg.backbone, vb.pp("backbone"))?,
-            img_proj: candle_nn::conv2d(
-                cfg.backbone.feature_channels(),
-                d,
-                1,
-                candle_nn::Conv2dConfig::default(),
-                vb.pp("encoder_img_feat_input_proj"),
-            )?,
-            camera_embed: vb.get_with_hints(
-                (cfg.cameras, 1, d),
-                "encoder_camera_embed",
-                embedding,
-            )?,
+            vision,
             state_proj: layers::linear(cfg.state_dim, d, vb.pp("encoder_robot_state_input_proj"))?,
             language_proj,
             latent_proj: layers::linear(cfg.latent, d, vb.pp("encoder_latent_input_proj"))?,
@@ -292,22 +306,8 @@ impl Act {
         train: bool,
     ) -> candle_core::Result<Tensor> {
         let c = &self.cfg;
-        let (b, cams, _, h, w) = images.dims5()?;
         let d = c.hidden;
-        // (B·C, F, h, w) -> (B·C, D, h, w)
-        let feat = self
-            .img_proj
-            .forward(
-                &self
-                    .backbone
-                    .forward(&images.reshape((b * cams, 3, h, w))?)?,
-            )?;
-        let (_, _, fh, fw) = feat.dims4()?;
-        // (B, C·h·w, D)
-        let img_tokens = feat
-            .reshape((b, cams, d, fh * fw))?
-            .transpose(2, 3)?
-            .reshape((b, cams * fh * fw, d))?;
+        let (b, cams, _, h, w) = images.dims5()?;
         let mut tokens = vec![
             self.latent_proj.forward(z)?.unsqueeze(1)?,
             self.state_proj.forward(state)?.unsqueeze(1)?,
@@ -315,18 +315,35 @@ impl Act {
         if let (Some(p), Some(l)) = (&self.language_proj, language) {
             tokens.push(p.forward(&rms_normalised(l)?)?.unsqueeze(1)?);
         }
-        tokens.push(img_tokens);
+        let mut positions = vec![self.pos_1d.clone()];
+        if let Some(v) = &self.vision {
+            // (B·C, F, h, w) -> (B·C, D, h, w)
+            let feat = v.img_proj.forward(&v.backbone.forward(&images.reshape((
+                b * cams,
+                3,
+                h,
+                w,
+            ))?)?)?;
+            let (_, _, fh, fw) = feat.dims4()?;
+            // (B, C·h·w, D)
+            tokens.push(
+                feat.reshape((b, cams, d, fh * fw))?
+                    .transpose(2, 3)?
+                    .reshape((b, cams * fh * fw, d))?,
+            );
+            // (C, h·w, D) -> (C·h·w, D): the same 2-D sine table per camera, plus a learned
+            // per-camera embedding so cameras are told apart.
+            positions.push(
+                self.img_pos
+                    .unsqueeze(0)?
+                    .broadcast_add(&v.camera_embed)?
+                    .reshape((cams * fh * fw, d))?,
+            );
+        }
         // (B, S_enc, D)
         let x = Tensor::cat(&tokens, 1)?;
-        // (C, h·w, D) -> (C·h·w, D): the same 2-D sine table per camera, plus a learned
-        // per-camera embedding so cameras are told apart.
-        let img_pos = self
-            .img_pos
-            .unsqueeze(0)?
-            .broadcast_add(&self.camera_embed)?
-            .reshape((cams * fh * fw, d))?;
         // (1, S_enc, D)
-        let pos = Tensor::cat(&[&self.pos_1d, &img_pos], 0)?.unsqueeze(0)?;
+        let pos = Tensor::cat(&positions, 0)?.unsqueeze(0)?;
         let memory = self.encoder.forward(&x, Some(&pos), None, train)?;
         // The decoder's input is the learned queries themselves (DETR/ACT feed zeros; with
         // zeros the first layer's value projection gets no gradient at all).

@@ -284,7 +284,7 @@ fn validate_rejects_contradictions() {
     );
     check(&|c| c.chunk = 0, "`chunk`");
     check(&|c| c.heads = 0, "`heads`");
-    check(&|c| c.cameras = 0, "`cameras`");
+    check(&|c| c.action_dim = 0, "`action_dim`");
     check(&|c| c.state_dim = 0, "`state_dim`");
     check(&|c| c.dropout = 1.0, "`dropout`");
     check(&|c| c.dropout = -0.1, "`dropout`");
@@ -372,7 +372,9 @@ fn assert_all_gradients(cfg: &ActConfig) {
                 .unwrap()
                 > 0.0
         });
-        if !nonzero {
+        // A key bias adds q·b to every score of a query alike, and softmax ignores that: its
+        // gradient is zero up to rounding (seen exactly 0.0 now and then), so it is not checked.
+        if !nonzero && !name.ends_with("k_proj.bias") {
             missing.push(name.clone());
         }
     }
@@ -389,6 +391,28 @@ fn every_parameter_gets_a_gradient_narrow_with_language() {
 #[test]
 fn every_parameter_gets_a_gradient_narrow_without_language() {
     assert_all_gradients(&tiny(0));
+}
+
+#[test]
+fn a_state_only_policy_has_no_image_path_and_trains() {
+    let mut cfg = tiny(8);
+    cfg.cameras = 0;
+    assert_eq!(cfg.encoder_tokens(), 3);
+    let (varmap, act) = build(&cfg);
+    let names: Vec<String> = varmap.data().lock().unwrap().keys().cloned().collect();
+    assert!(
+        !names
+            .iter()
+            .any(|n| n.starts_with("backbone.") || n.contains("img_feat") || n.contains("camera")),
+        "{names:?}"
+    );
+    let b = batch(&cfg);
+    assert_eq!(b.images.dims(), &[B, 0, 3, 16, 16]);
+    let pred = act
+        .predict(&b.state, &b.images, b.language.as_ref())
+        .unwrap();
+    assert_eq!(pred.dims(), &[B, 4, 6]);
+    assert_all_gradients(&cfg);
 }
 
 #[test]
