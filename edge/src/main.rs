@@ -146,6 +146,12 @@ enum Command {
         /// weighs all about alike; a negative m favours the newest chunks).
         #[arg(long, default_value_t = 0.01, allow_negative_numbers = true)]
         ensemble_m: f64,
+        /// Ask the brain for a chunk every N camera frames (1 = every frame, the temporal
+        /// ensembling of ACT; near the chunk length with `--blend newest` = executing most of
+        /// each chunk before re-planning, lerobot's `n_action_steps`). Keep N frames shorter
+        /// than a chunk, or the arm holds between chunks.
+        #[arg(long, default_value_t = 1)]
+        query_every: u64,
         /// How long to wait for a brain before each trial [s].
         #[arg(long, default_value_t = 60.0)]
         wait_brain_s: f64,
@@ -281,6 +287,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             blend,
             ensemble_m,
+            query_every,
             wait_brain_s,
             max_duration_s,
             json,
@@ -294,6 +301,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 BlendArg::Newest => Blend::NewestWins,
             };
             cfg.wait_brain_s = wait_brain_s;
+            cfg.query_every = query_every;
             cfg.validate()?;
             prepare_out(&cfg.cell.out)?;
             run_trials(&cfg, &net, json)

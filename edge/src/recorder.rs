@@ -191,6 +191,9 @@ pub struct RecorderConfig {
     /// `Observation` (latest follower state + every camera's frame + the instruction) on
     /// Zenoh each time the last camera's frame of a tick arrives. Default false.
     pub autonomous: bool,
+    /// Autonomous mode: publish the observation of every `observe_every`-th complete camera
+    /// frame only (the first included); every frame is still recorded. Default 1.
+    pub observe_every: u64,
 }
 
 impl RecorderConfig {
@@ -204,6 +207,7 @@ impl RecorderConfig {
             flush_every_messages: DEFAULT_FLUSH_EVERY_MESSAGES,
             chunk_size_bytes: DEFAULT_CHUNK_SIZE_BYTES,
             autonomous: false,
+            observe_every: 1,
         }
     }
 
@@ -497,6 +501,9 @@ struct Observer {
     /// Cameras filled for the current frame stamp.
     filled: usize,
     published: u64,
+    /// Complete frames seen, and every how many one is published.
+    frames: u64,
+    every: u64,
 }
 
 /// The writer side, owned by the recorder thread.
@@ -670,6 +677,8 @@ impl Sink {
                 msg,
                 filled: 0,
                 published: 0,
+                frames: 0,
+                every: cfg.observe_every.max(1),
             })
         } else {
             None
@@ -820,6 +829,11 @@ impl Sink {
         let complete = o.filled == o.msg.images.len();
         o.filled = 0;
         if !complete {
+            return Ok(());
+        }
+        let due = o.frames.is_multiple_of(o.every);
+        o.frames += 1;
+        if !due {
             return Ok(());
         }
         o.msg.header.stamp = Time::from_nanos(stamp_ns);
@@ -1468,6 +1482,53 @@ mod tests {
         let id = RobotId::new("test-cell").expect("valid id");
         assert_eq!(on_wire(&Stream::EpisodeMeta.key(&id)).len(), 2);
         assert_eq!(on_wire(&Stream::Instruction.key(&id)).len(), 1);
+        std::fs::remove_dir_all(dir).expect("clean up");
+    }
+
+    #[test]
+    fn an_autonomous_recorder_publishes_every_nth_frame_as_an_observation() {
+        let mut config = zenoh::Config::default();
+        config
+            .insert_json5("scouting/multicast/enabled", "false")
+            .expect("config");
+        config
+            .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
+            .expect("config");
+        let session = zenoh::open(config).wait().expect("open a zenoh session");
+        let id = RobotId::new("test-cell").expect("valid id");
+        let got: Received = Arc::default();
+        let sink = Arc::clone(&got);
+        let _sub = session
+            .declare_subscriber(Stream::Observation.key(&id))
+            .callback(move |s| {
+                sink.lock()
+                    .expect("lock")
+                    .push((String::new(), s.payload().to_bytes().into_owned()));
+            })
+            .wait()
+            .expect("subscribe");
+        let dir = testing::tmp_dir("rec-observe");
+        let mut cfg = testing::config(&dir.join("ep.mcap"));
+        cfg.autonomous = true;
+        cfg.observe_every = 3;
+        let recorder = Recorder::start(cfg, Some(session.clone())).expect("start");
+        testing::send_episode(&recorder);
+        recorder.finish().expect("finish");
+        let frames = TICKS.div_ceil(10);
+        let want: Vec<u64> = (0..frames).step_by(3).map(|f| f * 10_000_000).collect();
+        let got: Vec<u64> = got
+            .lock()
+            .expect("lock")
+            .iter()
+            .map(|(_, b)| {
+                cdr::decode::<bilat_schemas::msg::Observation>(b)
+                    .expect("an observation")
+                    .header
+                    .stamp
+                    .as_nanos()
+            })
+            .collect();
+        assert_eq!(got, want);
         std::fs::remove_dir_all(dir).expect("clean up");
     }
 

@@ -46,6 +46,9 @@ pub struct RunConfig {
     pub chunk_capacity: usize,
     /// A trial ends this long after its last stage is reached [s]. Default 0.5.
     pub settle_s: f64,
+    /// Ask the brain for a chunk every this many camera frames (an observation is published
+    /// on those frames only). Default 1: every frame, as temporal ensembling expects.
+    pub query_every: u64,
 }
 
 impl RunConfig {
@@ -57,6 +60,7 @@ impl RunConfig {
             wait_brain_s: 60.0,
             chunk_capacity: 32,
             settle_s: 0.5,
+            query_every: 1,
         }
     }
 
@@ -75,6 +79,11 @@ impl RunConfig {
         }
         if self.chunk_capacity == 0 {
             return Err(EdgeError::Config("chunk capacity must be ≥ 1".into()));
+        }
+        if self.query_every == 0 {
+            return Err(EdgeError::Config(
+                "--query-every must be ≥ 1 (camera frames between observations)".into(),
+            ));
         }
         Ok(())
     }
@@ -303,6 +312,7 @@ impl Trial<'_> {
         let mut renderer = Renderer::new(&cell, cell_cfg.camera_width, cell_cfg.camera_height);
         let mut rcfg = RecorderConfig::new(path.clone(), robot.clone(), spec.clone());
         rcfg.autonomous = true;
+        rcfg.observe_every = cfg.query_every;
         let recorder = Recorder::start(rcfg, Some(self.session.clone()))?;
         let tap = recorder.tap();
 
