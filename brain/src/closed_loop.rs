@@ -318,6 +318,7 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
         ..cfg.clone()
     };
     let by_instruction = evaluate::samples_by_instruction(&train_records);
+    let reference = evaluate::reference_poses(&train_records);
     let instructions: Vec<String> = if cfg.instructions.is_empty() {
         by_instruction.keys().cloned().collect()
     } else {
@@ -486,7 +487,7 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
         }
         let rows: Vec<evaluate::InstructionRuns> = instructions
             .iter()
-            .map(|i| evaluate::runs_of(&records, i))
+            .map(|i| evaluate::runs_of(&records, i, &reference))
             .collect();
         for r in &rows {
             if !cfg.rescore && r.trials.len() != cfg.trials {
@@ -1011,7 +1012,9 @@ impl std::fmt::Display for Report {
         for s in &stage_names {
             let _ = write!(head, "  {s:<ws$}");
         }
-        head.push_str("  in-band θ  in-band τ  W1/W1ₜ θ  W1/W1ₜ τ  median τ [N·m]  grasps  grade");
+        head.push_str(
+            "  path dev  in-band θ  in-band τ  W1/W1ₜ θ  W1/W1ₜ τ  median τ [N·m]  grasps  grade",
+        );
         writeln!(f, "{head}")?;
         writeln!(f, "{}", "─".repeat(head.chars().count()))?;
         for m in &self.models {
@@ -1030,7 +1033,8 @@ impl std::fmt::Display for Report {
                 }
                 let _ = write!(
                     line,
-                    "  {:<9}  {:<9}  {:<8}  {:<8}  {:<14}  {:<6}  {}",
+                    "  {:<8}  {:<9}  {:<9}  {:<8}  {:<8}  {:<14}  {:<6}  {}",
+                    opt(r.path_deviation, 2),
                     opt(r.in_band.angle, 2),
                     opt(r.in_band.torque, 2),
                     opt(r.w1_normalised.angle, 2),
@@ -1050,14 +1054,17 @@ impl std::fmt::Display for Report {
         writeln!(
             f,
             "○ every instruction in band ≥ {:.1} (θ and τ) and the runs' median torques ordered \
-             like the training medians ({}); △ ordered, in band < {:.1}; × not separated",
+             like the training medians ({}); △ ordered, in band < {:.1}; × not separated; \
+             path dev: the trials' median of the mean distance [rad] of the arm's pose from the \
+             nearest demonstrated one over the first {:.0} s",
             evaluate::IN_BAND_GOOD,
             self.training_order
                 .iter()
                 .map(|s| format!("{s:?}"))
                 .collect::<Vec<_>>()
                 .join(" < "),
-            evaluate::IN_BAND_GOOD
+            evaluate::IN_BAND_GOOD,
+            evaluate::PATH_HORIZON_S
         )?;
         for m in &self.models {
             for n in &m.notes {
@@ -1099,6 +1106,7 @@ mod tests {
             },
             grasped: true,
             grasp: Vec::new(),
+            arm_path: Vec::new(),
         };
         let data = Path::new("data/sponge");
         let sponge = [record("sponge-twisting"), record("sponge-twisting")];

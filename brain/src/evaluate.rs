@@ -24,6 +24,15 @@
 //!   △ when ordered but some in-band rate is lower; × when not separated (runs' medians out of
 //!   order, equal, or missing because an instruction's runs never grasped).
 //!
+//! And per trial, how closely the arm kept to what was demonstrated — the figure to watch while
+//! success is still rare, since a trial that fails at the grasp may have followed the
+//! demonstrations up to it, or left them in the first second:
+//!
+//! - **path deviation** \[rad\]: the mean, over the first [`PATH_HORIZON_S`] of the trial at
+//!   [`PATH_RATE_HZ`], of the Euclidean distance from the follower's arm pose (every joint but
+//!   the grippers) to the nearest pose of any demonstration, any instruction, any time. A
+//!   held-out demonstration scores about 0.03 on the cup; the row shows the trials' median.
+//!
 //! ```
 //! use bilat_brain::evaluate::{percentile, wasserstein1};
 //! assert_eq!(wasserstein1(&[0.0, 1.0], &[2.0]), Some(1.5));
@@ -43,6 +52,10 @@ pub const IN_BAND_GOOD: f64 = 0.8;
 pub const BAND_LO: f64 = 0.05;
 /// Upper edge of the training band (95th percentile).
 pub const BAND_HI: f64 = 0.95;
+/// The part of a trial its path deviation covers [s] (cup: wait, reach, approach and the grasp).
+pub const PATH_HORIZON_S: f64 = 6.0;
+/// Rate at which arm paths are sampled and compared [Hz] (the camera rate).
+pub const PATH_RATE_HZ: f64 = 100.0;
 
 // ---------------------------------------------------------------------------------------------
 // Statistics on 1-D samples
@@ -255,6 +268,9 @@ pub struct InstructionRuns {
     pub trials: Vec<TrialStages>,
     /// Trials that had a grasp window.
     pub trials_with_grasp: usize,
+    /// Each trial's [`path_deviation`] against the demonstrations (trials without a
+    /// comparable path are left out).
+    pub path_deviation: Vec<f64>,
 }
 
 /// The grade of an encoder (DESIGN.md §9).
@@ -309,6 +325,10 @@ pub struct Row {
     /// `w1` divided by the W1 between this instruction's training samples and the other's
     /// (nearest other, with more than two).
     pub w1_normalised: PerQuantity<Option<f64>>,
+    /// Median of the trials' [`path_deviation`] \[rad\].
+    pub path_deviation: Option<f64>,
+    /// Each trial's path deviation \[rad\].
+    pub path_deviation_trials: Vec<f64>,
 }
 
 /// Table I rows and grade of one model.
@@ -433,6 +453,11 @@ pub fn score_model(train: &BTreeMap<String, Samples>, runs: &[InstructionRuns]) 
                     angle: norm(w1.angle, sep.angle),
                     torque: norm(w1.torque, sep.torque),
                 },
+                path_deviation: {
+                    let s = sorted_finite(&r.path_deviation);
+                    (!s.is_empty()).then(|| percentile(&s, 0.5))
+                },
+                path_deviation_trials: r.path_deviation.clone(),
             }
         })
         .collect();
@@ -473,6 +498,37 @@ pub fn score_model(train: &BTreeMap<String, Samples>, runs: &[InstructionRuns]) 
     }
 }
 
+/// Path deviation of a trial: the mean over its first `horizon` poses of the Euclidean distance
+/// to the nearest pose of `reference` (all the demonstrations' poses, pooled). `None` when
+/// either is empty or the dimensions differ.
+///
+/// ```
+/// use bilat_brain::evaluate::path_deviation;
+/// let reference = vec![vec![0.0, 0.0], vec![1.0, 0.0]];
+/// // (0.0 + 0.5 + 0.3) / 3: on the first pose, halfway between, 0.3 off the second.
+/// let trial = vec![vec![0.0, 0.0], vec![0.5, 0.0], vec![1.0, 0.3], vec![9.0, 9.0]];
+/// let d = path_deviation(&trial, &reference, 3).unwrap();
+/// assert!((d - 0.8 / 3.0).abs() < 1e-12);
+/// ```
+pub fn path_deviation(trial: &[Vec<f64>], reference: &[Vec<f64>], horizon: usize) -> Option<f64> {
+    let poses = &trial[..trial.len().min(horizon)];
+    let dim = poses.first()?.len();
+    if reference.is_empty() || poses.iter().chain(reference).any(|p| p.len() != dim) {
+        return None;
+    }
+    let total: f64 = poses
+        .iter()
+        .map(|p| {
+            reference
+                .iter()
+                .map(|q| p.iter().zip(q).map(|(a, b)| (a - b) * (a - b)).sum::<f64>())
+                .fold(f64::INFINITY, f64::min)
+                .sqrt()
+        })
+        .sum();
+    Some(total / poses.len() as f64)
+}
+
 // ---------------------------------------------------------------------------------------------
 // Reading recordings
 
@@ -496,6 +552,9 @@ pub struct EpisodeRecord {
     /// `(angle, torque)` of the follower's gripper joints (all of them, pooled) inside the
     /// grasp window.
     pub grasp: Vec<(f64, f64)>,
+    /// The follower's arm pose (every joint but the grippers, in spec order) at
+    /// [`PATH_RATE_HZ`] from the episode's start.
+    pub arm_path: Vec<Vec<f64>>,
 }
 
 /// Reads one recording: its final `EpisodeMeta` and the follower gripper samples inside its
@@ -508,6 +567,7 @@ pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
         ))
     })?;
     let grasped = meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite();
+    let arm_path = read_arm_path(path, &meta)?;
     Ok(EpisodeRecord {
         path: path.to_owned(),
         task: meta.task,
@@ -521,7 +581,43 @@ pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
         },
         grasped,
         grasp,
+        arm_path,
     })
+}
+
+/// The follower's non-gripper joint angles at [`PATH_RATE_HZ`]: the first message at or after
+/// each sampling instant.
+fn read_arm_path(
+    path: &Path,
+    meta: &bilat_schemas::msg::EpisodeMeta,
+) -> Result<Vec<Vec<f64>>, BrainError> {
+    let spec: bilat_schemas::robot::RobotSpec = serde_json::from_str(&meta.robot_spec_json)
+        .map_err(|e| {
+            BrainError::Dataset(format!(
+                "{}: its robot spec is not valid: {e}",
+                path.display()
+            ))
+        })?;
+    let grippers = spec.gripper_indices();
+    let arm: Vec<usize> = (0..spec.dof()).filter(|i| !grippers.contains(i)).collect();
+    let topic = bilat_schemas::keys::Stream::FollowerJointState.topic();
+    let period_ns = (1e9 / PATH_RATE_HZ) as u64;
+    let mut next_ns = None;
+    let mut out = Vec::new();
+    bilat_schemas::episode::read_messages::<BrainError>(path, |m| {
+        if m.topic != topic {
+            return Ok(());
+        }
+        let js: bilat_schemas::msg::JointState = bilat_schemas::cdr::decode(m.data)?;
+        let t = js.header.stamp.as_nanos();
+        let due = *next_ns.get_or_insert(t);
+        if t >= due && js.position.len() == spec.dof() {
+            out.push(arm.iter().map(|&i| js.position[i]).collect());
+            next_ns = Some(due + period_ns);
+        }
+        Ok(())
+    })?;
+    Ok(out)
 }
 
 /// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file; an error when
@@ -573,8 +669,22 @@ pub fn samples_by_instruction(records: &[EpisodeRecord]) -> BTreeMap<String, (us
     out
 }
 
-/// The runs of `instruction` among `records`, for [`score_model`].
-pub fn runs_of(records: &[EpisodeRecord], instruction: &str) -> InstructionRuns {
+/// Every arm pose of `records` (the demonstrations), pooled: the reference of
+/// [`path_deviation`].
+pub fn reference_poses(records: &[EpisodeRecord]) -> Vec<Vec<f64>> {
+    records
+        .iter()
+        .flat_map(|r| r.arm_path.iter().cloned())
+        .collect()
+}
+
+/// The runs of `instruction` among `records`, for [`score_model`], with their path deviation
+/// from `reference` ([`reference_poses`] of the demonstrations).
+pub fn runs_of(
+    records: &[EpisodeRecord],
+    instruction: &str,
+    reference: &[Vec<f64>],
+) -> InstructionRuns {
     let mine: Vec<&EpisodeRecord> = records
         .iter()
         .filter(|r| r.instruction == instruction)
@@ -588,6 +698,16 @@ pub fn runs_of(records: &[EpisodeRecord], instruction: &str) -> InstructionRuns 
         samples,
         trials: mine.iter().map(|r| r.stages.clone()).collect(),
         trials_with_grasp: mine.iter().filter(|r| r.grasped).count(),
+        path_deviation: mine
+            .iter()
+            .filter_map(|r| {
+                path_deviation(
+                    &r.arm_path,
+                    reference,
+                    (PATH_HORIZON_S * PATH_RATE_HZ).round() as usize,
+                )
+            })
+            .collect(),
     }
 }
 
@@ -706,6 +826,7 @@ mod tests {
 
     fn runs(instruction: &str, pairs: &[(f64, f64)], trials: Vec<TrialStages>) -> InstructionRuns {
         InstructionRuns {
+            path_deviation: Vec::new(),
             instruction: instruction.into(),
             samples: Samples::from_pairs(pairs),
             trials_with_grasp: if pairs.is_empty() { 0 } else { trials.len() },

@@ -157,6 +157,15 @@ pub fn check_model(m: &Value, trials: u64, instructions: &[&str], stages: &[&str
             .collect();
         assert_eq!(got, stages);
         assert_eq!(r["success"]["n"], trials);
+        // Every trial's arm path is compared with the demonstrations'.
+        let dev = r["path_deviation_trials"]
+            .as_array()
+            .expect("path deviations");
+        assert_eq!(dev.len() as u64, trials, "{r}");
+        for d in dev {
+            null_or_in(d, 0.0, 10.0, "path deviation");
+        }
+        null_or_in(&r["path_deviation"], 0.0, 10.0, "path deviation");
         for q in ["angle", "torque"] {
             null_or_in(&r["in_band"][q], 0.0, 1.0, "in-band");
             null_or_in(&r["w1"][q], 0.0, f64::INFINITY, "W1");
@@ -196,6 +205,8 @@ pub fn rescore_demos(
     assert_eq!(m["grade"], "○", "{m}");
     assert_eq!(m["ordered"], true);
     for row in m["rows"].as_array().expect("rows") {
+        // A demonstration never leaves the demonstrated poses.
+        assert_eq!(row["path_deviation"], 0.0, "{row}");
         for q in ["angle", "torque"] {
             assert_eq!(row["w1"][q], 0.0, "{row}");
             assert_eq!(row["w1_normalised"][q], 0.0, "{row}");
