@@ -62,9 +62,11 @@ impl CheckpointMeta {
         }
         self.act.validate()?;
         let d = self.spec.state_dim();
-        if self.act.state_dim != d || self.act.action_dim != d {
+        let input = crate::dataset::input_dim(d, self.dataset.history_frames);
+        if self.act.state_dim != input || self.act.action_dim != d {
             return bad(format!(
-                "the model expects state/action of {}/{} values but the robot spec ({}) has {d}",
+                "the model expects state/action of {}/{} values but the robot spec ({}) has {d} \
+                 (state input {input})",
                 self.act.state_dim, self.act.action_dim, self.spec.model
             ));
         }

@@ -69,6 +69,10 @@ pub struct DatasetConfig {
     /// The cameras the policy sees, by name, in this order: `None` = every recorded camera;
     /// empty = none (a state-only policy). Default `None`.
     pub cameras: Option<Vec<String>>,
+    /// Recent motion as a second part of the observation: with `n > 0` the policy's state
+    /// input is `[state(t), (state(t − n frames) − state(t)) / std]` (clamped to the episode's
+    /// start), so it can tell how long it has been at rest. 0 = the state alone. Default 0.
+    pub history_frames: usize,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -110,6 +114,7 @@ impl Default for DatasetConfig {
             relative_actions: true,
             relative_scope: RelativeScope::default(),
             cameras: None,
+            history_frames: 0,
         }
     }
 }
@@ -416,9 +421,13 @@ impl Sample {
     /// samples teaches the policy to steer back toward the demonstrations from where it
     /// finds itself, instead of only continuing from there.
     pub fn shift_state(&mut self, norm: &Normalization, i: usize, delta: f32) {
-        let d = self.state.len();
+        let d = self.state_raw.len();
         self.state_raw[i] += delta;
         self.state[i] += delta / norm.state_std[i];
+        if self.state.len() > d {
+            // The recent motion is measured from the moved state too.
+            self.state[d + i] -= delta / norm.state_std[i];
+        }
         if norm.is_relative(i) {
             for a in self.actions.chunks_exact_mut(d) {
                 a[i] -= delta / norm.action_std[i];
@@ -604,6 +613,12 @@ impl Dataset {
         self.spec.state_dim()
     }
 
+    /// Values of the policy's state input: the state, and its recent motion when
+    /// [`DatasetConfig::history_frames`] is set.
+    pub fn input_dim(&self) -> usize {
+        input_dim(self.state_dim(), self.config.history_frames)
+    }
+
     /// Cameras.
     pub fn cameras(&self) -> usize {
         self.episodes[0].cameras.len()
@@ -684,6 +699,16 @@ impl Dataset {
         let state_raw = e.follower[tick(t) * d..(tick(t) + 1) * d].to_vec();
         let mut state = state_raw.clone();
         self.norm.normalize_state(&mut state);
+        let h = self.config.history_frames;
+        if h > 0 {
+            let past = tick(t.saturating_sub(h)) * d;
+            push_motion(
+                &mut state,
+                &e.follower[past..past + d],
+                &state_raw,
+                &self.norm,
+            );
+        }
         let chunk = self.config.chunk;
         let mut actions = Vec::with_capacity(chunk * d);
         let mut action_pad = Vec::with_capacity(chunk);
@@ -707,6 +732,28 @@ impl Dataset {
             action_pad,
         }
     }
+}
+
+/// Values of a policy's state input for a robot state of `state_dim` values: doubled with
+/// recent motion (`history_frames > 0`).
+pub fn input_dim(state_dim: usize, history_frames: usize) -> usize {
+    if history_frames > 0 {
+        2 * state_dim
+    } else {
+        state_dim
+    }
+}
+
+/// Appends the recent motion `(past − now) / std` to a normalised state input (training and
+/// serving measure it the same way).
+pub fn push_motion(input: &mut Vec<f32>, past_raw: &[f32], now_raw: &[f32], norm: &Normalization) {
+    input.extend(
+        past_raw
+            .iter()
+            .zip(now_raw)
+            .zip(&norm.state_std)
+            .map(|((p, n), s)| (p - n) / s),
+    );
 }
 
 /// Frame `t` of an episode as `cameras × 3 × H × W` f32 in [0, 1].
@@ -1077,6 +1124,36 @@ pub(crate) mod tests {
         // The chunk runs past the end: padded and marked.
         let last = ds.sample_at(seq, 28);
         assert_eq!(last.action_pad, vec![0.0, 0.0, 1.0, 1.0]);
+        // Recent motion (5 frames = 50 ticks back): (θ0 then − θ0 now) / std after the state,
+        // clamped to the sequence's start, and re-measured when the state is shifted.
+        let hist = Dataset::load(
+            std::slice::from_ref(&d),
+            DatasetConfig {
+                history_frames: 5,
+                chunk: 4,
+                val_fraction: 0.0,
+                ..DatasetConfig::default()
+            },
+        )
+        .expect("load");
+        assert_eq!(hist.input_dim(), 30);
+        let motion = |s: &Sample| s.state[15] * hist.norm.state_std[0];
+        let mut h7 = hist.sample_at(&hist.train[3], 7);
+        assert_eq!(h7.state.len(), 30);
+        assert_eq!(h7.state[..15], s.state[..15]);
+        assert!(
+            (motion(&h7) - (23.0 - 73.0)).abs() < 1e-3,
+            "{}",
+            motion(&h7)
+        );
+        let h2 = hist.sample_at(&hist.train[3], 2);
+        assert!((motion(&h2) - (3.0 - 23.0)).abs() < 1e-3, "{}", motion(&h2));
+        h7.shift_state(&hist.norm, 0, 0.2);
+        assert!(
+            (motion(&h7) - (23.0 - 73.2)).abs() < 1e-3,
+            "{}",
+            motion(&h7)
+        );
         // Without DABI: one sequence.
         let ds1 = Dataset::load(
             std::slice::from_ref(&d),

@@ -169,6 +169,11 @@ enum Command {
         /// Default: every recorded camera. Serving picks these from the edge's observations
         #[arg(long, value_name = "NAMES", value_parser = parse_cameras)]
         cameras: Option<CameraList>,
+        /// Give the policy its recent motion too: the follower state N camera frames ago,
+        /// relative to now (serving keeps each robot's recent states), so that at rest it can
+        /// tell a pause that has just begun from one about to end. 0 = the state alone
+        #[arg(long, default_value_t = 0, value_name = "N")]
+        history_frames: usize,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -356,6 +361,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             absolute_velocities,
             absolute_grippers,
             cameras,
+            history_frames,
             velocity_noise,
             torque_noise,
             angle_noise,
@@ -395,6 +401,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     grippers: !absolute_grippers,
                 },
                 cameras: cameras.map(|c| c.0),
+                history_frames,
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;

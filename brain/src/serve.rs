@@ -29,7 +29,7 @@
 //! * The brain announces itself with the liveliness token `bilat/@brain/<id>` for as long as the
 //!   [`Server`] lives.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
@@ -168,11 +168,45 @@ pub struct ObservationCheck {
     height: usize,
     width: usize,
     norm: Normalization,
+    /// Each robot's recent states, for a policy that takes its recent motion.
+    history: Option<History>,
+}
+
+/// Per robot, the raw follower states of the last `span_ns` of edge time: what a policy
+/// trained with `history_frames` compares the present with (shared by the clones of one
+/// model's [`ObservationCheck`]).
+#[derive(Debug, Clone)]
+struct History {
+    span_ns: u64,
+    states: Arc<Mutex<HashMap<String, VecDeque<(u64, Vec<f32>)>>>>,
+}
+
+impl History {
+    /// Records `now` at `t_ns` and returns the state `span_ns` earlier: the newest one
+    /// recorded at or before then, or the robot's first (as training clamps to the episode's
+    /// start). A stamp earlier than the last one is a new trial (the edge clock restarted).
+    fn past(&self, robot: &RobotId, t_ns: u64, now: &[f32]) -> Vec<f32> {
+        let mut map = self
+            .states
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let q = map.entry(robot.as_str().to_owned()).or_default();
+        if q.back().is_some_and(|(t, _)| *t > t_ns) {
+            q.clear();
+        }
+        q.push_back((t_ns, now.to_vec()));
+        let target = t_ns.saturating_sub(self.span_ns);
+        while q.len() >= 2 && q[1].0 <= target {
+            q.pop_front();
+        }
+        q.front().map_or_else(|| now.to_vec(), |(_, s)| s.clone())
+    }
 }
 
 impl ObservationCheck {
-    /// The checks for a checkpoint.
-    pub fn new(meta: &CheckpointMeta) -> Self {
+    /// The checks for a checkpoint (a policy with recent motion gets an empty history).
+    pub fn new(meta: &CheckpointMeta, period_s: f64) -> Self {
+        let frames = meta.dataset.history_frames;
         Self {
             spec: meta.spec.clone(),
             joint_names: meta.spec.joint_names(),
@@ -180,6 +214,10 @@ impl ObservationCheck {
             height: meta.act.image_height,
             width: meta.act.image_width,
             norm: meta.norm.clone(),
+            history: (frames > 0).then(|| History {
+                span_ns: (frames as f64 * period_s * 1e9).round() as u64,
+                states: Arc::default(),
+            }),
         }
     }
 
@@ -320,6 +358,11 @@ impl ObservationCheck {
             let plane = 3 * h * w;
             crate::dataset::rgb8_to_chw(&img.data, &mut images[c * plane..(c + 1) * plane]);
         }
+        // Last, so that only observations that pass every check enter the history.
+        if let Some(h) = &self.history {
+            let past = h.past(robot, obs.header.stamp.as_nanos(), &state_raw);
+            crate::dataset::push_motion(&mut state, &past, &state_raw, &self.norm);
+        }
         Ok((state_raw, state, images))
     }
 }
@@ -333,6 +376,7 @@ pub struct Model {
     joint_names: Vec<String>,
     device: Device,
     workers: usize,
+    check: ObservationCheck,
 }
 
 /// The outcome of one forward pass.
@@ -364,7 +408,9 @@ impl Model {
         }
         let id = model_id(&policy.dir)?;
         let joint_names = policy.meta.spec.joint_names();
+        let check = ObservationCheck::new(&policy.meta, period_s);
         Ok(Self {
+            check,
             policy,
             cache,
             id,
@@ -403,9 +449,10 @@ impl Model {
         self.cache.len()
     }
 
-    /// The checks for this model's observations.
+    /// The checks for this model's observations; the clones of one share the robots'
+    /// recent states (a policy with recent motion).
     pub fn check(&self) -> ObservationCheck {
-        ObservationCheck::new(&self.policy.meta)
+        self.check.clone()
     }
 
     /// One batched forward pass over `inputs` (any number ≥ 1): a chunk per input, with
@@ -980,6 +1027,16 @@ mod tests {
 
     /// A tiny policy that sees only `cameras` (the observations carry [`CAMS`]).
     fn tiny_checkpoint_seeing(name: &str, encoder: EncoderKind, cameras: &[&str]) -> PathBuf {
+        tiny_policy(name, encoder, cameras, 0)
+    }
+
+    /// A tiny policy that sees `cameras` and, with `history_frames > 0`, its recent motion.
+    fn tiny_policy(
+        name: &str,
+        encoder: EncoderKind,
+        cameras: &[&str],
+        history_frames: usize,
+    ) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("bilat-serve-{name}-{}", std::process::id()));
         std::fs::remove_dir_all(&dir).ok();
         let spec = RobotSpec::open_manipulator_x();
@@ -1001,7 +1058,7 @@ mod tests {
             image_height: HW,
             image_width: HW,
             cameras: cameras.len(),
-            state_dim: d,
+            state_dim: crate::dataset::input_dim(d, history_frames),
             action_dim: d,
             language_dim: identity.dim,
             ..ActConfig::cpu()
@@ -1022,7 +1079,10 @@ mod tests {
             spec,
             cameras: cameras.iter().map(|s| (*s).to_owned()).collect(),
             instructions: vec!["softly grasp the cup".into()],
-            dataset: DatasetConfig::default(),
+            dataset: DatasetConfig {
+                history_frames,
+                ..DatasetConfig::default()
+            },
             step: 1,
             val_l1: None,
         };
@@ -1166,6 +1226,52 @@ mod tests {
             std::fs::remove_dir_all(&dir).ok();
         }
         std::fs::remove_dir_all(&all_dir).ok();
+    }
+
+    #[test]
+    fn a_policy_with_recent_motion_gets_each_robots_state_of_n_frames_ago() {
+        let dir = tiny_policy("history", EncoderKind::None, &CAMS, 3);
+        let mut m = model(&dir);
+        let d = RobotSpec::open_manipulator_x().state_dim();
+        let check = m.check();
+        let at = |robot: &str, seq: u64| {
+            check
+                .prepare(
+                    RobotId::new(robot).unwrap(),
+                    &observation(robot, seq, "x"),
+                    Instant::now(),
+                )
+                .unwrap()
+        };
+        let std = &m.meta().norm.state_std;
+        let motion = |p: &Prepared, past: &Prepared| -> Vec<f32> {
+            assert_eq!(p.state.len(), 2 * d);
+            (0..d)
+                .map(|i| p.state[d + i] - (past.state_raw[i] - p.state_raw[i]) / std[i])
+                .collect()
+        };
+        let zero = |v: Vec<f32>| v.iter().all(|x| x.abs() < 1e-6);
+        // Frames 0–2: the past is frame 0 (the start); from frame 3 on, three frames back.
+        let p: Vec<Prepared> = (0..6).map(|k| at("cell-1", k)).collect();
+        assert!(zero(motion(&p[0], &p[0])) && zero(motion(&p[2], &p[0])));
+        assert!(zero(motion(&p[5], &p[2])));
+        // Another robot has its own history; a stamp going back is a new trial.
+        assert!(zero(motion(&at("cell-2", 4), &at("cell-2", 4))));
+        let restart = at("cell-1", 1);
+        assert!(zero(motion(&restart, &restart)));
+        // The checks handed out share one history, and the model runs on the wider input.
+        let again = m
+            .check()
+            .prepare(
+                RobotId::new("cell-1").unwrap(),
+                &observation("cell-1", 4, "x"),
+                Instant::now(),
+            )
+            .unwrap();
+        assert!(zero(motion(&again, &restart)));
+        let out = m.infer(std::slice::from_ref(&again)).unwrap();
+        assert_eq!(out.chunks.len(), 1);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -284,7 +284,7 @@ pub fn make_batch(
             .flat_map(|s| f(s).iter().copied())
             .collect::<Vec<f32>>()
     };
-    let state = Tensor::from_vec(cat(&|s| &s.state), (b, d), device)?;
+    let state = Tensor::from_vec(cat(&|s| &s.state), (b, ds.input_dim()), device)?;
     let images = Tensor::from_vec(cat(&|s| &s.images), (b, cams, 3, h, w), device)?;
     let actions = Tensor::from_vec(cat(&|s| &s.actions), (b, chunk, d), device)?;
     let action_pad = Tensor::from_vec(cat(&|s| &s.action_pad), (b, chunk), device)?;
@@ -388,7 +388,7 @@ pub fn train(
     let device = Device::Cpu;
     let mut act = act.clone();
     act.cameras = ds.cameras();
-    act.state_dim = ds.state_dim();
+    act.state_dim = ds.input_dim();
     act.action_dim = ds.state_dim();
     act.language_dim = cache.dim();
     act.chunk = ds.config.chunk;
@@ -496,7 +496,7 @@ pub fn train(
         let dof = ds.spec.dof();
         for s in &mut samples {
             perturb(&mut s.state[dof..2 * dof], cfg.velocity_noise, &mut rng);
-            perturb(&mut s.state[2 * dof..], cfg.torque_noise, &mut rng);
+            perturb(&mut s.state[2 * dof..3 * dof], cfg.torque_noise, &mut rng);
             if cfg.angle_noise_rad > 0.0 {
                 for i in 0..dof {
                     let e = cfg.angle_noise_rad * standard_normal(&mut rng) as f32;

@@ -74,6 +74,16 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
         .expect("run bilat-edge");
     assert!(o.status.success(), "{}", text(&o));
     let data = dir.join("data");
+    // The edge's streams drop under congestion (its loops must never wait on the network), and
+    // `collect` publishes at ~20× real time: on a busy machine Zenoh dropped 1.6 s of the
+    // 1 kHz streams at the publisher (CI, session 12; the bridge itself dropped nothing). A
+    // user who wants every sample on the wire says so in the Zenoh config, as this test does.
+    let block = dir.join("block.json5");
+    std::fs::write(
+        &block,
+        r#"{ qos: { publication: [ { key_exprs: ["bilat/live-1/**"], config: { congestion_control: "block" } } ] } }"#,
+    )
+    .expect("write the Zenoh config");
     let o = Command::new(dash::edge())
         .args([
             "collect",
@@ -82,6 +92,8 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
             "--seed",
             "3",
         ])
+        .arg("--zenoh-config")
+        .arg(&block)
         .args(["--robot-id", "live-1", "--connect", &endpoint, "--out"])
         .arg(&data)
         .output()
@@ -109,16 +121,12 @@ fn live_session_from_an_edge_on_loopback_lands_in_the_rrd() {
     assert!(s.blueprints >= 1);
     assert!(!s.entities.keys().any(|e| e.contains("other-1")));
     let r = "robots/live-1";
-    // Zenoh on loopback with a bridge that keeps up: nothing is dropped by the bridge (its
-    // counters say 0 dropped); the edge starts publishing right after it opens its session, so
-    // the first part of the 13.7 s episode can go out before the bridge's subscription has
-    // reached it: measured 0.2 s on a quiet machine (98.7 % of joint states arrive), 0.63 s
-    // once in CI. Session 8 (the 11.2 s episode of the damped-squeeze operator, publishing at
-    // ~22× real time): 1.02–1.05 s missing in 6 of 9 runs on a quiet machine, and waiting
-    // 0.5 s instead of 0.2 s for the subscriptions did not change it, so the loss is not (only)
-    // at the start; where the edge's puts are lost is not known yet. Up to 1.5 s of the 1 kHz
-    // streams may be missing, no more.
-    let missing_allowance = 1500;
+    // Zenoh on loopback with a bridge that keeps up, the edge's streams set to block: nothing
+    // is dropped on the way (session 12: 11 228 of 11 228 joint states, where with the
+    // default drop-under-congestion 1.0–1.6 s went missing in sessions 8–12). What may still
+    // be missing is the start: the edge publishes right after it opens its session, before
+    // the bridge's subscription may have reached it (measured up to 0.63 s once in CI).
+    let missing_allowance = 1000;
     for (role, topic) in [
         ("leader", "/leader/joint_state"),
         ("follower", "/follower/joint_state"),
