@@ -178,8 +178,11 @@ pub struct ObservationCheck {
 #[derive(Debug, Clone)]
 struct History {
     span_ns: u64,
-    states: Arc<Mutex<HashMap<String, VecDeque<(u64, Vec<f32>)>>>>,
+    states: Arc<Mutex<HashMap<String, StateLog>>>,
 }
+
+/// One robot's recent `(stamp [ns], raw state)`, oldest first.
+type StateLog = VecDeque<(u64, Vec<f32>)>;
 
 impl History {
     /// Records `now` at `t_ns` and returns the state `span_ns` earlier: the newest one

@@ -148,6 +148,19 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
         let o = brain(&["eval-offline", "--model", m, "--data", d]);
         assert!(o.status.success(), "{name}: {}", text(&o));
     }
+    // A policy given its recent motion trains, and offline evaluation measures it the same way.
+    let hist = dir.join("history");
+    let h = hist.to_str().expect("utf8");
+    let o = train(
+        d,
+        "hashed",
+        h,
+        "20",
+        &["--eval-every", "20", "--history-frames", "5"],
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let o = brain(&["eval-offline", "--model", h, "--data", d]);
+    assert!(o.status.success(), "history: {}", text(&o));
     // A camera the recordings lack is named, with the ones they have.
     let o = train(
         d,
