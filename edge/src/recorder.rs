@@ -1419,8 +1419,8 @@ mod tests {
     /// (key expression, payload) pairs a subscriber received.
     type Received = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
 
-    #[test]
-    fn zenoh_carries_the_same_bytes_as_the_file() {
+    /// A Zenoh session listening on a free loopback port, without scouting.
+    fn loopback_session() -> zenoh::Session {
         let mut config = zenoh::Config::default();
         config
             .insert_json5("scouting/multicast/enabled", "false")
@@ -1428,7 +1428,12 @@ mod tests {
         config
             .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
             .expect("config");
-        let session = zenoh::open(config).wait().expect("open a zenoh session");
+        zenoh::open(config).wait().expect("open a zenoh session")
+    }
+
+    #[test]
+    fn zenoh_carries_the_same_bytes_as_the_file() {
+        let session = loopback_session();
         let got: Received = Arc::default();
         let sink = Arc::clone(&got);
         let _sub = session
@@ -1487,14 +1492,7 @@ mod tests {
 
     #[test]
     fn an_autonomous_recorder_publishes_every_nth_frame_as_an_observation() {
-        let mut config = zenoh::Config::default();
-        config
-            .insert_json5("scouting/multicast/enabled", "false")
-            .expect("config");
-        config
-            .insert_json5("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#)
-            .expect("config");
-        let session = zenoh::open(config).wait().expect("open a zenoh session");
+        let session = loopback_session();
         let id = RobotId::new("test-cell").expect("valid id");
         let got: Received = Arc::default();
         let sink = Arc::clone(&got);
