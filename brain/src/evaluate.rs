@@ -560,14 +560,26 @@ pub struct EpisodeRecord {
 /// Reads one recording: its final `EpisodeMeta` and the follower gripper samples inside its
 /// grasp window. A file without a finished `EpisodeMeta` (the writer died) is an error.
 pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
-    let (meta, grasp) = bilat_schemas::episode::read_grasp(path)?.ok_or_else(|| {
+    // The follower's poses at PATH_RATE_HZ, every joint, collected in the same pass.
+    let period_ns = (1e9 / PATH_RATE_HZ) as u64;
+    let mut next_ns: Option<u64> = None;
+    let mut poses: Vec<Vec<f64>> = Vec::new();
+    let (meta, grasp) = bilat_schemas::episode::read_grasp_with(path, |js| {
+        let t = js.header.stamp.as_nanos();
+        let due = *next_ns.get_or_insert(t);
+        if t >= due {
+            poses.push(js.position.clone());
+            next_ns = Some(due + period_ns);
+        }
+    })?
+    .ok_or_else(|| {
         BrainError::Dataset(format!(
             "{}: no finished episode metadata (/episode/meta): the recording was cut short",
             path.display()
         ))
     })?;
     let grasped = meta.grasp_start_s.is_finite() && meta.grasp_end_s.is_finite();
-    let arm_path = read_arm_path(path, &meta)?;
+    let arm_path = arm_joints(path, &meta, poses)?;
     Ok(EpisodeRecord {
         path: path.to_owned(),
         task: meta.task,
@@ -585,11 +597,12 @@ pub fn read_episode(path: &Path) -> Result<EpisodeRecord, BrainError> {
     })
 }
 
-/// The follower's non-gripper joint angles at [`PATH_RATE_HZ`]: the first message at or after
-/// each sampling instant.
-fn read_arm_path(
+/// The arm joints (all but the grippers of the episode's robot spec) of follower `poses`;
+/// poses of another length are left out.
+fn arm_joints(
     path: &Path,
     meta: &bilat_schemas::msg::EpisodeMeta,
+    poses: Vec<Vec<f64>>,
 ) -> Result<Vec<Vec<f64>>, BrainError> {
     let spec: bilat_schemas::robot::RobotSpec = serde_json::from_str(&meta.robot_spec_json)
         .map_err(|e| {
@@ -599,25 +612,17 @@ fn read_arm_path(
             ))
         })?;
     let grippers = spec.gripper_indices();
-    let arm: Vec<usize> = (0..spec.dof()).filter(|i| !grippers.contains(i)).collect();
-    let topic = bilat_schemas::keys::Stream::FollowerJointState.topic();
-    let period_ns = (1e9 / PATH_RATE_HZ) as u64;
-    let mut next_ns = None;
-    let mut out = Vec::new();
-    bilat_schemas::episode::read_messages::<BrainError>(path, |m| {
-        if m.topic != topic {
-            return Ok(());
-        }
-        let js: bilat_schemas::msg::JointState = bilat_schemas::cdr::decode(m.data)?;
-        let t = js.header.stamp.as_nanos();
-        let due = *next_ns.get_or_insert(t);
-        if t >= due && js.position.len() == spec.dof() {
-            out.push(arm.iter().map(|&i| js.position[i]).collect());
-            next_ns = Some(due + period_ns);
-        }
-        Ok(())
-    })?;
-    Ok(out)
+    Ok(poses
+        .into_iter()
+        .filter(|p| p.len() == spec.dof())
+        .map(|p| {
+            p.into_iter()
+                .enumerate()
+                .filter(|(i, _)| !grippers.contains(i))
+                .map(|(_, v)| v)
+                .collect()
+        })
+        .collect())
 }
 
 /// The `*.mcap` files of `dir` (sorted), or `dir` itself when it is a file; an error when

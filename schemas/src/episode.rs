@@ -71,10 +71,24 @@ pub type GripSamples = Vec<(f64, f64)>;
 /// # Errors
 /// As [`read_grasp_grippers`].
 pub fn read_grasp(path: &Path) -> Result<Option<(EpisodeMeta, GripSamples)>, SchemaError> {
-    Ok(read_grasp_grippers(path)?.map(|(meta, per)| {
-        let pooled = per.into_iter().flat_map(|(_, s)| s).collect();
-        (meta, pooled)
-    }))
+    read_grasp_with(path, |_| {})
+}
+
+/// [`read_grasp`], handing every follower joint state to `on_follower` on the way (one pass
+/// over the file for whatever else a caller wants of the follower, e.g. its arm path).
+///
+/// # Errors
+/// As [`read_grasp_grippers`].
+pub fn read_grasp_with(
+    path: &Path,
+    on_follower: impl FnMut(&JointState),
+) -> Result<Option<(EpisodeMeta, GripSamples)>, SchemaError> {
+    Ok(
+        read_grasp_grippers_with(path, on_follower)?.map(|(meta, per)| {
+            let pooled = per.into_iter().flat_map(|(_, s)| s).collect();
+            (meta, pooled)
+        }),
+    )
 }
 
 /// Grasp-phase samples per gripper joint, with its name.
@@ -89,6 +103,14 @@ pub type NamedGrips = Vec<(String, GripSamples)>;
 /// The file cannot be read, a message does not decode, or the metadata's robot spec does not
 /// parse.
 pub fn read_grasp_grippers(path: &Path) -> Result<Option<(EpisodeMeta, NamedGrips)>, SchemaError> {
+    read_grasp_grippers_with(path, |_| {})
+}
+
+/// [`read_grasp_grippers`], handing every follower joint state to `on_follower` on the way.
+fn read_grasp_grippers_with(
+    path: &Path,
+    mut on_follower: impl FnMut(&JointState),
+) -> Result<Option<(EpisodeMeta, NamedGrips)>, SchemaError> {
     let meta_topic = Stream::EpisodeMeta.topic();
     let follower_topic = Stream::FollowerJointState.topic();
     let mut meta: Option<EpisodeMeta> = None;
@@ -115,6 +137,7 @@ pub fn read_grasp_grippers(path: &Path) -> Result<Option<(EpisodeMeta, NamedGrip
             meta = Some(me);
         } else if m.topic == follower_topic {
             let js: JointState = decode(m.data)?;
+            on_follower(&js);
             let t = js.header.stamp.as_secs_f64();
             for (k, (_, i)) in grippers.iter().enumerate() {
                 if let (Some(a), Some(tq)) = (js.position.get(*i), js.effort.get(*i)) {
