@@ -434,6 +434,20 @@ impl Sample {
             }
         }
     }
+
+    /// Adds observation noise `noise` (normalised units) to state dimensions `first..`, the
+    /// targets unchanged: the policy sees a noisy reading of where it is. The recent motion,
+    /// if any, is measured from the noisy reading too.
+    pub fn add_observed_noise(&mut self, first: usize, noise: &[f32]) {
+        let d = self.state_raw.len();
+        let with_motion = self.state.len() > d;
+        for (k, e) in noise.iter().enumerate() {
+            self.state[first + k] += e;
+            if with_motion {
+                self.state[d + first + k] -= e;
+            }
+        }
+    }
 }
 
 /// The `.mcap` files in a folder (sorted), or the file itself.
@@ -1154,6 +1168,13 @@ pub(crate) mod tests {
             "{}",
             motion(&h7)
         );
+        // Observation noise moves the reading and the motion measured from it, not the targets.
+        let (before, targets) = (h7.state[0], h7.actions.clone());
+        h7.add_observed_noise(0, &[0.5]);
+        assert!((h7.state[0] - before - 0.5).abs() < 1e-6);
+        let want = 23.0 - 73.2 - 0.5 * hist.norm.state_std[0];
+        assert!((motion(&h7) - want).abs() < 1e-3, "{}", motion(&h7));
+        assert_eq!(h7.actions, targets);
         // Without DABI: one sequence.
         let ds1 = Dataset::load(
             std::slice::from_ref(&d),

@@ -495,8 +495,13 @@ pub fn train(
         }
         let dof = ds.spec.dof();
         for s in &mut samples {
-            perturb(&mut s.state[dof..2 * dof], cfg.velocity_noise, &mut rng);
-            perturb(&mut s.state[2 * dof..3 * dof], cfg.torque_noise, &mut rng);
+            for (first, sigma) in [(dof, cfg.velocity_noise), (2 * dof, cfg.torque_noise)] {
+                if sigma > 0.0 {
+                    let mut noise = vec![0.0; dof];
+                    perturb(&mut noise, sigma, &mut rng);
+                    s.add_observed_noise(first, &noise);
+                }
+            }
             if cfg.angle_noise_rad > 0.0 {
                 for i in 0..dof {
                     let e = cfg.angle_noise_rad * standard_normal(&mut rng) as f32;
