@@ -1025,15 +1025,11 @@ mod tests {
     const HW: usize = 16;
 
     fn tiny_checkpoint(name: &str, encoder: EncoderKind) -> PathBuf {
-        tiny_checkpoint_seeing(name, encoder, &CAMS)
+        tiny_policy(name, encoder, &CAMS, 0)
     }
 
-    /// A tiny policy that sees only `cameras` (the observations carry [`CAMS`]).
-    fn tiny_checkpoint_seeing(name: &str, encoder: EncoderKind, cameras: &[&str]) -> PathBuf {
-        tiny_policy(name, encoder, cameras, 0)
-    }
-
-    /// A tiny policy that sees `cameras` and, with `history_frames > 0`, its recent motion.
+    /// A tiny policy that sees `cameras` (the observations carry [`CAMS`]) and, with
+    /// `history_frames > 0`, its recent motion.
     fn tiny_policy(
         name: &str,
         encoder: EncoderKind,
@@ -1214,7 +1210,7 @@ mod tests {
         let plane = 3 * HW * HW;
         let full = prepared(&all, "cell-1", 5, "x");
         for (name, cameras) in [("cams-side", vec!["side"]), ("cams-none", vec![])] {
-            let dir = tiny_checkpoint_seeing(name, EncoderKind::None, &cameras);
+            let dir = tiny_policy(name, EncoderKind::None, &cameras, 0);
             let mut m = model(&dir);
             let p = prepared(&m, "cell-1", 5, "x");
             let want: &[f32] = if cameras.is_empty() {

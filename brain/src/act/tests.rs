@@ -37,9 +37,11 @@ fn tiny(language_dim: usize) -> ActConfig {
     }
 }
 
+/// The model of `cfg` with seeded initial weights: every test sees the same model on every run
+/// (candle's own initialisation is unseeded, and made some assertions hold only usually).
 fn build(cfg: &ActConfig) -> (VarMap, Act) {
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let vb = rng::seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu);
     let act = Act::new(cfg, vb).unwrap();
     (varmap, act)
 }
@@ -175,8 +177,9 @@ fn padded_action_changes_nothing() {
     assert_eq!(same.l1, base.l1);
     assert_eq!(same.kl, base.kl);
 
-    // Changing an unpadded position does change the loss.
-    a[6] += 5.0; // sample 0, step 1
+    // Changing an unpadded position does change the loss (by far more than the
+    // prediction's own size, whatever the initial weights).
+    a[6] += 50.0; // sample 0, step 1
     changed.actions = Tensor::from_vec(a, (B, 4, 6), &Device::Cpu).unwrap();
     let other = act.loss_with_noise(&changed, false, Some(&eps)).unwrap();
     assert!((other.l1 - base.l1).abs() > 1e-3);
