@@ -62,7 +62,7 @@ impl CheckpointMeta {
         }
         self.act.validate()?;
         let d = self.spec.state_dim();
-        let input = crate::dataset::input_dim(d, self.dataset.history_frames);
+        let input = crate::dataset::input_dim(d, &self.dataset);
         if self.act.state_dim != input || self.act.action_dim != d {
             return bad(format!(
                 "the model expects state/action of {}/{} values but the robot spec ({}) has {d} \

@@ -73,6 +73,9 @@ pub struct DatasetConfig {
     /// input is `[state(t), (state(t − n frames) − state(t)) / std]` (clamped to the episode's
     /// start), so it can tell how long it has been at rest. 0 = the state alone. Default 0.
     pub history_frames: usize,
+    /// The time since the episode began as more state inputs ([`push_elapsed`]), so that
+    /// at rest the policy can tell when the demonstrations moved on. Default off.
+    pub elapsed_time: bool,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -115,6 +118,7 @@ impl Default for DatasetConfig {
             relative_scope: RelativeScope::default(),
             cameras: None,
             history_frames: 0,
+            elapsed_time: false,
         }
     }
 }
@@ -205,6 +209,8 @@ pub struct Episode {
     pub height: usize,
     /// Joint ticks per camera frame (r).
     pub ticks_per_frame: usize,
+    /// Time between joint ticks [s].
+    pub tick_period_s: f64,
     /// Follower state per joint tick, `state_dim` values each.
     pub follower: Vec<f32>,
     /// Leader state per joint tick.
@@ -356,6 +362,7 @@ pub fn load_episode(path: &Path) -> Result<Episode, BrainError> {
         width,
         height,
         ticks_per_frame: ratio.round() as usize,
+        tick_period_s: 1.0 / meta.joint_rate_hz,
         follower,
         leader,
         frames,
@@ -424,7 +431,7 @@ impl Sample {
         let d = self.state_raw.len();
         self.state_raw[i] += delta;
         self.state[i] += delta / norm.state_std[i];
-        if self.state.len() > d {
+        if self.state.len() >= 2 * d {
             // The recent motion is measured from the moved state too.
             self.state[d + i] -= delta / norm.state_std[i];
         }
@@ -440,7 +447,7 @@ impl Sample {
     /// if any, is measured from the noisy reading too.
     pub fn add_observed_noise(&mut self, first: usize, noise: &[f32]) {
         let d = self.state_raw.len();
-        let with_motion = self.state.len() > d;
+        let with_motion = self.state.len() >= 2 * d;
         for (k, e) in noise.iter().enumerate() {
             self.state[first + k] += e;
             if with_motion {
@@ -630,7 +637,7 @@ impl Dataset {
     /// Values of the policy's state input: the state, and its recent motion when
     /// [`DatasetConfig::history_frames`] is set.
     pub fn input_dim(&self) -> usize {
-        input_dim(self.state_dim(), self.config.history_frames)
+        input_dim(self.state_dim(), &self.config)
     }
 
     /// Cameras.
@@ -723,6 +730,9 @@ impl Dataset {
                 &self.norm,
             );
         }
+        if self.config.elapsed_time {
+            push_elapsed(&mut state, tick(t) as f64 * e.tick_period_s);
+        }
         let chunk = self.config.chunk;
         let mut actions = Vec::with_capacity(chunk * d);
         let mut action_pad = Vec::with_capacity(chunk);
@@ -749,12 +759,34 @@ impl Dataset {
 }
 
 /// Values of a policy's state input for a robot state of `state_dim` values: doubled with
-/// recent motion (`history_frames > 0`).
-pub fn input_dim(state_dim: usize, history_frames: usize) -> usize {
-    if history_frames > 0 {
-        2 * state_dim
-    } else {
-        state_dim
+/// recent motion (`history_frames > 0`), one more with the elapsed time.
+pub fn input_dim(state_dim: usize, config: &DatasetConfig) -> usize {
+    let motion = if config.history_frames > 0 { 2 } else { 1 };
+    motion * state_dim + if config.elapsed_time { ELAPSED_DIMS } else { 0 }
+}
+
+/// Seconds over which the elapsed-time input's linear part grows from 0 to 1 (about a
+/// cup-stacking episode); later times keep growing linearly.
+pub const ELAPSED_SCALE_S: f64 = 10.0;
+
+/// Periods [s] of the elapsed-time input's sine and cosine pairs: from a quarter second
+/// (sharp enough to place the end of a pause) to longer than an episode.
+pub const ELAPSED_PERIODS_S: [f64; 6] = [0.25, 0.5, 1.0, 2.0, 4.0, 8.0];
+
+/// Values of the elapsed-time input.
+pub const ELAPSED_DIMS: usize = 1 + 2 * ELAPSED_PERIODS_S.len();
+
+/// Appends the elapsed-time input for `t_s` seconds since the episode (or trial) began:
+/// `t / 10 s`, then `sin(2πt/P), cos(2πt/P)` for every period of [`ELAPSED_PERIODS_S`] —
+/// a Fourier embedding, as for a diffusion model's step, so that a linear projection can
+/// resolve moments a quarter second apart (a bare `t / 10 s` left departures from rest
+/// blurred). Training and serving compute it the same way.
+pub fn push_elapsed(input: &mut Vec<f32>, t_s: f64) {
+    input.push((t_s / ELAPSED_SCALE_S) as f32);
+    for p in ELAPSED_PERIODS_S {
+        let phase = std::f64::consts::TAU * t_s / p;
+        input.push(phase.sin() as f32);
+        input.push(phase.cos() as f32);
     }
 }
 
@@ -1175,6 +1207,40 @@ pub(crate) mod tests {
         let want = 23.0 - 73.2 - 0.5 * hist.norm.state_std[0];
         assert!((motion(&h7) - want).abs() < 1e-3, "{}", motion(&h7));
         assert_eq!(h7.actions, targets);
+        // Elapsed time: tick 73 of a 1 kHz recording is 0.073 s, the last inputs; noise and a
+        // shifted state leave them alone, with or without the recent motion before them.
+        let mut want = Vec::new();
+        push_elapsed(&mut want, 0.073);
+        assert_eq!(want.len(), ELAPSED_DIMS);
+        assert!((want[0] - 0.0073).abs() < 1e-7, "{}", want[0]);
+        // The quarter-second pair: 0.073 s is 0.292 of its period.
+        let phase = std::f32::consts::TAU * 0.292;
+        assert!((want[1] - phase.sin()).abs() < 1e-5 && (want[2] - phase.cos()).abs() < 1e-5);
+        for history_frames in [0, 5] {
+            let timed = Dataset::load(
+                std::slice::from_ref(&d),
+                DatasetConfig {
+                    history_frames,
+                    elapsed_time: true,
+                    chunk: 4,
+                    val_fraction: 0.0,
+                    ..DatasetConfig::default()
+                },
+            )
+            .expect("load");
+            let n = if history_frames > 0 { 30 } else { 15 };
+            assert_eq!(timed.input_dim(), n + ELAPSED_DIMS);
+            let mut t7 = timed.sample_at(&timed.train[3], 7);
+            assert_eq!(t7.state[..15], s.state[..15]);
+            assert_eq!(t7.state[n..], want[..]);
+            t7.shift_state(&timed.norm, 0, 0.2);
+            t7.add_observed_noise(0, &[0.5; 15]);
+            assert_eq!(t7.state[n..], want[..]);
+            // The first frame of phase 0 is t = 0: linear part 0, every sine 0, cosine 1.
+            let t0 = timed.sample_at(&timed.train[0], 0);
+            assert_eq!(t0.state[n], 0.0);
+            assert!(t0.state[n + 1..].chunks(2).all(|sc| sc == [0.0, 1.0]));
+        }
         // Without DABI: one sequence.
         let ds1 = Dataset::load(
             std::slice::from_ref(&d),

@@ -174,6 +174,10 @@ enum Command {
         /// tell a pause that has just begun from one about to end. 0 = the state alone
         #[arg(long, default_value_t = 0, value_name = "N")]
         history_frames: usize,
+        /// Give the policy the time since the episode began (the edge's trial clock when
+        /// serving), so that at rest it can tell when the demonstrations moved on
+        #[arg(long)]
+        elapsed_time: bool,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -362,6 +366,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             absolute_grippers,
             cameras,
             history_frames,
+            elapsed_time,
             velocity_noise,
             torque_noise,
             angle_noise,
@@ -402,6 +407,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 },
                 cameras: cameras.map(|c| c.0),
                 history_frames,
+                elapsed_time,
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;

@@ -170,6 +170,8 @@ pub struct ObservationCheck {
     norm: Normalization,
     /// Each robot's recent states, for a policy that takes its recent motion.
     history: Option<History>,
+    /// Whether the policy takes the time since the trial began.
+    elapsed_time: bool,
 }
 
 /// Per robot, the raw follower states of the last `span_ns` of edge time: what a policy
@@ -221,6 +223,7 @@ impl ObservationCheck {
                 span_ns: (frames as f64 * period_s * 1e9).round() as u64,
                 states: Arc::default(),
             }),
+            elapsed_time: meta.dataset.elapsed_time,
         }
     }
 
@@ -365,6 +368,11 @@ impl ObservationCheck {
         if let Some(h) = &self.history {
             let past = h.past(robot, obs.header.stamp.as_nanos(), &state_raw);
             crate::dataset::push_motion(&mut state, &past, &state_raw, &self.norm);
+        }
+        if self.elapsed_time {
+            // The edge's clock restarts at every trial, as a recording's does.
+            let t_s = obs.header.stamp.as_nanos() as f64 * 1e-9;
+            crate::dataset::push_elapsed(&mut state, t_s);
         }
         Ok((state_raw, state, images))
     }
@@ -1025,16 +1033,16 @@ mod tests {
     const HW: usize = 16;
 
     fn tiny_checkpoint(name: &str, encoder: EncoderKind) -> PathBuf {
-        tiny_policy(name, encoder, &CAMS, 0)
+        tiny_policy(name, encoder, &CAMS, DatasetConfig::default())
     }
 
-    /// A tiny policy that sees `cameras` (the observations carry [`CAMS`]) and, with
-    /// `history_frames > 0`, its recent motion.
+    /// A tiny policy that sees `cameras` (the observations carry [`CAMS`]) and the extra
+    /// inputs `dataset` asks for (recent motion, elapsed time).
     fn tiny_policy(
         name: &str,
         encoder: EncoderKind,
         cameras: &[&str],
-        history_frames: usize,
+        dataset: DatasetConfig,
     ) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("bilat-serve-{name}-{}", std::process::id()));
         std::fs::remove_dir_all(&dir).ok();
@@ -1057,7 +1065,7 @@ mod tests {
             image_height: HW,
             image_width: HW,
             cameras: cameras.len(),
-            state_dim: crate::dataset::input_dim(d, history_frames),
+            state_dim: crate::dataset::input_dim(d, &dataset),
             action_dim: d,
             language_dim: identity.dim,
             ..ActConfig::cpu()
@@ -1078,10 +1086,7 @@ mod tests {
             spec,
             cameras: cameras.iter().map(|s| (*s).to_owned()).collect(),
             instructions: vec!["softly grasp the cup".into()],
-            dataset: DatasetConfig {
-                history_frames,
-                ..DatasetConfig::default()
-            },
+            dataset,
             step: 1,
             val_l1: None,
         };
@@ -1210,7 +1215,7 @@ mod tests {
         let plane = 3 * HW * HW;
         let full = prepared(&all, "cell-1", 5, "x");
         for (name, cameras) in [("cams-side", vec!["side"]), ("cams-none", vec![])] {
-            let dir = tiny_policy(name, EncoderKind::None, &cameras, 0);
+            let dir = tiny_policy(name, EncoderKind::None, &cameras, DatasetConfig::default());
             let mut m = model(&dir);
             let p = prepared(&m, "cell-1", 5, "x");
             let want: &[f32] = if cameras.is_empty() {
@@ -1229,7 +1234,15 @@ mod tests {
 
     #[test]
     fn a_policy_with_recent_motion_gets_each_robots_state_of_n_frames_ago() {
-        let dir = tiny_policy("history", EncoderKind::None, &CAMS, 3);
+        let dir = tiny_policy(
+            "history",
+            EncoderKind::None,
+            &CAMS,
+            DatasetConfig {
+                history_frames: 3,
+                ..DatasetConfig::default()
+            },
+        );
         let mut m = model(&dir);
         let d = RobotSpec::open_manipulator_x().state_dim();
         let check = m.check();
@@ -1270,6 +1283,38 @@ mod tests {
         assert!(zero(motion(&again, &restart)));
         let out = m.infer(std::slice::from_ref(&again)).unwrap();
         assert_eq!(out.chunks.len(), 1);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_policy_with_elapsed_time_gets_the_observation_stamp() {
+        let dir = tiny_policy(
+            "elapsed",
+            EncoderKind::None,
+            &CAMS,
+            DatasetConfig {
+                elapsed_time: true,
+                ..DatasetConfig::default()
+            },
+        );
+        let mut m = model(&dir);
+        let d = RobotSpec::open_manipulator_x().state_dim();
+        let check = m.check();
+        for seq in [0, 150, 3] {
+            // Stamps seq × 10 ms (a stamp going back is simply an earlier time of a new trial).
+            let p = check
+                .prepare(
+                    RobotId::new("cell-1").unwrap(),
+                    &observation("cell-1", seq, "x"),
+                    Instant::now(),
+                )
+                .unwrap();
+            let mut want = Vec::new();
+            crate::dataset::push_elapsed(&mut want, seq as f64 * 0.01);
+            assert_eq!(p.state.len(), d + want.len());
+            assert_eq!(p.state[d..], want[..]);
+            assert_eq!(m.infer(std::slice::from_ref(&p)).unwrap().chunks.len(), 1);
+        }
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -148,7 +148,8 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
         let o = brain(&["eval-offline", "--model", m, "--data", d]);
         assert!(o.status.success(), "{name}: {}", text(&o));
     }
-    // A policy given its recent motion trains, and offline evaluation measures it the same way.
+    // A policy given its recent motion and the elapsed time trains, the checkpoint says so,
+    // and offline evaluation measures both the same way.
     let hist = dir.join("history");
     let h = hist.to_str().expect("utf8");
     let o = train(
@@ -156,9 +157,21 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
         "hashed",
         h,
         "20",
-        &["--eval-every", "20", "--history-frames", "5"],
+        &[
+            "--eval-every",
+            "20",
+            "--history-frames",
+            "5",
+            "--elapsed-time",
+        ],
     );
     assert!(o.status.success(), "{}", text(&o));
+    let meta = std::fs::read_to_string(hist.join("checkpoint.json")).expect("meta");
+    let meta = meta.replace([' ', '\n'], "");
+    assert!(
+        meta.contains(r#""history_frames":5"#) && meta.contains(r#""elapsed_time":true"#),
+        "{meta}"
+    );
     let o = brain(&["eval-offline", "--model", h, "--data", d]);
     assert!(o.status.success(), "history: {}", text(&o));
     // A camera the recordings lack is named, with the ones they have.
