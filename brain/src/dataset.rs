@@ -406,8 +406,11 @@ pub struct Dataset {
 /// One sample, normalised.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
-    /// Follower state at t, `state_dim` values (normalised).
+    /// The policy's state input (normalised): the follower state at t, `state_dim` values,
+    /// then its recent motion (`state_dim` more, when `motion`) and the elapsed time.
     pub state: Vec<f32>,
+    /// Whether `state` carries the recent motion after the state.
+    pub motion: bool,
     /// The same state, raw (what relative actions are measured from).
     pub state_raw: Vec<f32>,
     /// Images at t: `cameras × 3 × H × W`, f32 in [0, 1] (channel-first).
@@ -431,7 +434,7 @@ impl Sample {
         let d = self.state_raw.len();
         self.state_raw[i] += delta;
         self.state[i] += delta / norm.state_std[i];
-        if self.state.len() >= 2 * d {
+        if self.motion {
             // The recent motion is measured from the moved state too.
             self.state[d + i] -= delta / norm.state_std[i];
         }
@@ -447,10 +450,9 @@ impl Sample {
     /// if any, is measured from the noisy reading too.
     pub fn add_observed_noise(&mut self, first: usize, noise: &[f32]) {
         let d = self.state_raw.len();
-        let with_motion = self.state.len() >= 2 * d;
         for (k, e) in noise.iter().enumerate() {
             self.state[first + k] += e;
-            if with_motion {
+            if self.motion {
                 self.state[d + first + k] -= e;
             }
         }
@@ -634,8 +636,9 @@ impl Dataset {
         self.spec.state_dim()
     }
 
-    /// Values of the policy's state input: the state, and its recent motion when
-    /// [`DatasetConfig::history_frames`] is set.
+    /// Values of the policy's state input: the state, its recent motion when
+    /// [`DatasetConfig::history_frames`] is set, and the elapsed time when
+    /// [`DatasetConfig::elapsed_time`] is.
     pub fn input_dim(&self) -> usize {
         input_dim(self.state_dim(), &self.config)
     }
@@ -749,6 +752,7 @@ impl Dataset {
         }
         Sample {
             state,
+            motion: h > 0,
             state_raw,
             images: images_chw(e, t),
             instruction: seq.instruction,
@@ -759,7 +763,7 @@ impl Dataset {
 }
 
 /// Values of a policy's state input for a robot state of `state_dim` values: doubled with
-/// recent motion (`history_frames > 0`), one more with the elapsed time.
+/// recent motion (`history_frames > 0`), [`ELAPSED_DIMS`] more with the elapsed time.
 pub fn input_dim(state_dim: usize, config: &DatasetConfig) -> usize {
     let motion = if config.history_frames > 0 { 2 } else { 1 };
     motion * state_dim + if config.elapsed_time { ELAPSED_DIMS } else { 0 }

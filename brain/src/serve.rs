@@ -1245,16 +1245,9 @@ mod tests {
         );
         let mut m = model(&dir);
         let d = RobotSpec::open_manipulator_x().state_dim();
-        let check = m.check();
-        let at = |robot: &str, seq: u64| {
-            check
-                .prepare(
-                    RobotId::new(robot).unwrap(),
-                    &observation(robot, seq, "x"),
-                    Instant::now(),
-                )
-                .unwrap()
-        };
+        // Every `prepared` takes a fresh clone of the model's check: the clones share one
+        // history, or none of the motions below would be measured from earlier frames.
+        let at = |robot: &str, seq: u64| prepared(&m, robot, seq, "x");
         let std = &m.meta().norm.state_std;
         let motion = |p: &Prepared, past: &Prepared| -> Vec<f32> {
             assert_eq!(p.state.len(), 2 * d);
@@ -1271,15 +1264,8 @@ mod tests {
         assert!(zero(motion(&at("cell-2", 4), &at("cell-2", 4))));
         let restart = at("cell-1", 1);
         assert!(zero(motion(&restart, &restart)));
-        // The checks handed out share one history, and the model runs on the wider input.
-        let again = m
-            .check()
-            .prepare(
-                RobotId::new("cell-1").unwrap(),
-                &observation("cell-1", 4, "x"),
-                Instant::now(),
-            )
-            .unwrap();
+        // The model runs on the wider input.
+        let again = at("cell-1", 4);
         assert!(zero(motion(&again, &restart)));
         let out = m.infer(std::slice::from_ref(&again)).unwrap();
         assert_eq!(out.chunks.len(), 1);
@@ -1299,16 +1285,9 @@ mod tests {
         );
         let mut m = model(&dir);
         let d = RobotSpec::open_manipulator_x().state_dim();
-        let check = m.check();
         for seq in [0, 150, 3] {
             // Stamps seq × 10 ms (a stamp going back is simply an earlier time of a new trial).
-            let p = check
-                .prepare(
-                    RobotId::new("cell-1").unwrap(),
-                    &observation("cell-1", seq, "x"),
-                    Instant::now(),
-                )
-                .unwrap();
+            let p = prepared(&m, "cell-1", seq, "x");
             let mut want = Vec::new();
             crate::dataset::push_elapsed(&mut want, seq as f64 * 0.01);
             assert_eq!(p.state.len(), d + want.len());
