@@ -1,20 +1,20 @@
 //! Building blocks that backpropagate: layer norm, group norm, attention, feed-forward and the
 //! fixed sine position embeddings.
 //!
-//! Only differentiable primitives (and the custom ops of `act::ops`, which have their own
-//! backward passes) are used in anything trained: `candle_nn::ops::softmax` (not
-//! `softmax_last_dim`) and `ops::layer_norm_slow` (not `LayerNorm::forward`), see
-//! `shared/NOTES.md`.
+//! Only differentiable operations are used in anything trained: candle primitives and the
+//! custom ops of `act::ops`, which have their own backward passes (layer norm, softmax and
+//! group norm among them) — not candle's fused `softmax_last_dim` or `LayerNorm::forward`,
+//! which silently detach the graph (see `shared/NOTES.md`).
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
 #![allow(clippy::needless_pass_by_value)]
 
-use candle_core::{D, DType, Device, Tensor};
-use candle_nn::{VarBuilder, ops};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
 
 /// Layer-norm epsilon (PyTorch's default).
 const LN_EPS: f32 = 1e-5;
 
-pub use super::ops::{add_rows, mul_rows};
+pub use super::ops::add_rows;
 
 /// A fully connected layer `y = x Wᵀ + b` on `(.., in)` inputs, PyTorch names (`weight`
 /// `(out, in)`, `bias` `(out)`) and candle's/PyTorch's initialisation; the bias is added with
@@ -76,15 +76,9 @@ impl LayerNorm {
         })
     }
 
-    /// `(.., D) -> (.., D)`: `ops::layer_norm_slow`'s normalisation, with the affine applied by
-    /// [`mul_rows`]/[`add_rows`].
+    /// `(.., D) -> (.., D)`: one custom op ([`super::ops::layer_norm`]) forward and backward.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let d = x.dim(D::Minus1)?;
-        let mean = (x.sum_keepdim(D::Minus1)? / d as f64)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = (xc.sqr()?.sum_keepdim(D::Minus1)? / d as f64)?;
-        let xn = xc.broadcast_div(&(var + f64::from(LN_EPS))?.sqrt()?)?;
-        add_rows(&mul_rows(&xn, &self.weight)?, &self.bias)
+        super::ops::layer_norm(x, &self.weight, &self.bias, LN_EPS)
     }
 }
 
@@ -190,7 +184,7 @@ impl Attention {
             if let Some(m) = &mask {
                 scores = scores.broadcast_add(m)?;
             }
-            let attn = ops::softmax(&scores, D::Minus1)?;
+            let attn = super::ops::softmax_last_dim(&scores)?;
             let attn = dropout(&attn, self.dropout, train)?;
             heads.push(attn.matmul(&vh)?);
         }

@@ -8,9 +8,10 @@
 //! - A transformer decoder with `chunk` learned queries and a linear action head.
 //! - Loss: L1 on the normalised action chunk, padded positions excluded, plus β·KL.
 //!
-//! Everything trained uses differentiable primitives only (`ops::softmax`, layer norm and group
-//! norm from primitives, max-pool from slices): some fused candle ops silently detach the graph,
-//! and a unit test checks that every trainable parameter receives a non-zero gradient.
+//! Everything trained uses differentiable operations only (candle primitives, max-pool from
+//! slices, and custom ops with their own backward passes for im2col, layer norm, softmax and
+//! group norm): some fused candle ops silently detach the graph, and a unit test checks that
+//! every trainable parameter receives a non-zero gradient.
 //!
 //! Usage:
 //! ```ignore

@@ -6,15 +6,18 @@
 //!   padding included; its backward is the matching col2im (a scatter-add). Composed from
 //!   primitives it was a padded copy, a copy per stride phase and a stack of k·k slices, with
 //!   a zero-filled gradient buffer for each of them in the backward pass.
-//! - [`add_rows`] / [`mul_rows`]: `x + v`, `x · v` with `v` repeated over `x`'s leading
-//!   dimensions (biases, layer-norm affines), one pass forward; the backward's sum over rows is
+//! - [`add_rows`]: `x + v` with `v` repeated over `x`'s leading dimensions (biases, position
+//!   embeddings), one pass forward; the backward's sum over rows is
 //!   a matrix product (`1ᵀ · G`), because candle's backward of a broadcast over leading
 //!   dimensions takes its general strided sum, which profiling showed as the largest single
 //!   cost of a training step.
-//!
 //! - [`group_norm`]: statistics, normalisation and the per-channel affine in one pass over
 //!   the channels-first map, its backward the closed-form group-norm gradient; composed, it
 //!   was two transposed copies each way and a dozen full-size temporaries.
+//! - [`layer_norm`] and [`softmax_last_dim`]: one pass per row forward and backward, where
+//!   the compositions were about ten and five whole-tensor operations (and their backward
+//!   passes more). Measured (session 14, one thread, interleaved in one process): training
+//!   steps 5–13 % faster; inference within the noise.
 //!
 //! All are f32 on the CPU (the policy's only dtype and device); they refuse anything else with
 //! an error. Each is checked against the primitive composition it replaces, values and
@@ -285,12 +288,6 @@ pub fn add_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
     row_op(x, v, RowOp::Add)
 }
 
-/// `x · v` with `v` repeated over `x`'s leading dimensions (any other broadcast falls back to
-/// `broadcast_mul`).
-pub fn mul_rows(x: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
-    row_op(x, v, RowOp::Mul)
-}
-
 /// Group norm over channels-first maps `(C, N, H, W)` with a per-channel affine: statistics
 /// per (group, sample) over the group's channels and the map.
 #[derive(Debug, Clone, Copy)]
@@ -465,6 +462,236 @@ pub fn group_norm(
         .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
+/// Layer norm over the last dimension of `(n, d)` rows, then `· weight + bias` (`(d)` each).
+#[derive(Debug, Clone, Copy)]
+struct LayerNormOp {
+    d: usize,
+    eps: f32,
+}
+
+impl LayerNormOp {
+    /// `(mean, 1/std)` of one row (two passes: the mean, then the centred squares).
+    fn stats(&self, row: &[f32]) -> (f32, f32) {
+        let n = row.len().max(1) as f32;
+        let mean = row.iter().sum::<f32>() / n;
+        let var = row.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        (mean, 1.0 / (var + self.eps).sqrt())
+    }
+
+    fn check(&self, x: &[f32], w: &[f32], b: &[f32]) -> candle_core::Result<()> {
+        if self.d == 0 || !x.len().is_multiple_of(self.d) || w.len() != self.d || b.len() != self.d
+        {
+            return Err(candle_core::Error::Msg(format!(
+                "layer norm: {} values in rows of {} with weight {} and bias {}",
+                x.len(),
+                self.d,
+                w.len(),
+                b.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "layer-norm")?;
+        let w = contiguous_f32(s2, l2, "layer-norm")?;
+        let b = contiguous_f32(s3, l3, "layer-norm")?;
+        self.check(x, w, b)?;
+        let mut out = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(self.d) {
+            let (mean, rstd) = self.stats(row);
+            out.extend(
+                row.iter()
+                    .zip(w.iter().zip(b))
+                    .map(|(&v, (&wi, &bi))| (v - mean) * rstd * wi + bi),
+            );
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let packed =
+            x.contiguous()?
+                .apply_op3_no_bwd(w, &grad.contiguous()?, &LayerNormGrad(*self))?;
+        let len = x.elem_count();
+        Ok((
+            Some(packed.narrow(0, 0, len)?.reshape(x.shape())?),
+            Some(packed.narrow(0, len, self.d)?.reshape(w.shape())?),
+            Some(packed.narrow(0, len + self.d, self.d)?.reshape(w.shape())?),
+        ))
+    }
+}
+
+/// The gradients of [`LayerNormOp`] from `(x, weight, grad)`, packed as one vector
+/// `[dx (n·d), dweight (d), dbias (d)]`.
+struct LayerNormGrad(LayerNormOp);
+
+impl CustomOp3 for LayerNormGrad {
+    fn name(&self) -> &'static str {
+        "layer-norm-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = &self.0;
+        let d = op.d;
+        let x = contiguous_f32(s1, l1, "layer-norm-grad")?;
+        let w = contiguous_f32(s2, l2, "layer-norm-grad")?;
+        let dy = contiguous_f32(s3, l3, "layer-norm-grad")?;
+        op.check(x, w, w)?;
+        let len = x.len();
+        let mut out = vec![0f32; len + 2 * d];
+        let (dx, rest) = out.split_at_mut(len);
+        let (dw, db) = rest.split_at_mut(d);
+        let mut xhat = vec![0f32; d];
+        for ((row, g), dxr) in x
+            .chunks_exact(d)
+            .zip(dy.chunks_exact(d))
+            .zip(dx.chunks_exact_mut(d))
+        {
+            let (mean, rstd) = op.stats(row);
+            // Σ dx̂ and Σ dx̂·x̂ over the row, dx̂ = dy·weight.
+            let (mut s1, mut s2) = (0f32, 0f32);
+            for i in 0..d {
+                let xh = (row[i] - mean) * rstd;
+                xhat[i] = xh;
+                let gh = g[i] * w[i];
+                s1 += gh;
+                s2 += gh * xh;
+                dw[i] += g[i] * xh;
+                db[i] += g[i];
+            }
+            let (k1, k2) = (s1 / d as f32, s2 / d as f32);
+            for i in 0..d {
+                dxr[i] = rstd * (g[i] * w[i] - k1 - xhat[i] * k2);
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(len + 2 * d)))
+    }
+}
+
+/// Layer norm over the last dimension of `x` `(.., D)` (biased variance, `eps` inside the
+/// square root, as PyTorch), then `· weight + bias`; `weight`, `bias` `(D)`. One pass
+/// forward, one backward (the closed-form layer-norm gradient).
+pub fn layer_norm(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    eps: f32,
+) -> candle_core::Result<Tensor> {
+    let d = x.dim(candle_core::D::Minus1)?;
+    let op = LayerNormOp { d, eps };
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+}
+
+/// Softmax over the last dimension (rows of `d`), with its backward pass
+/// `dx = y ⊙ (dy − Σ dy ⊙ y)` (candle's fused `softmax_last_dim` has none).
+#[derive(Debug, Clone, Copy)]
+struct SoftmaxOp {
+    d: usize,
+}
+
+impl CustomOp1 for SoftmaxOp {
+    fn name(&self) -> &'static str {
+        "softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "softmax")?;
+        if self.d == 0 || !x.len().is_multiple_of(self.d) {
+            return Err(candle_core::Error::Msg(format!(
+                "softmax: {} values are not rows of {}",
+                x.len(),
+                self.d
+            )));
+        }
+        let mut out = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(self.d) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let start = out.len();
+            out.extend(row.iter().map(|&v| (v - max).exp()));
+            let sum: f32 = out[start..].iter().sum();
+            let inv = 1.0 / sum;
+            for v in &mut out[start..] {
+                *v *= inv;
+            }
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &SoftmaxGrad(*self),
+        )?))
+    }
+}
+
+/// The gradient of [`SoftmaxOp`] from `(y, dy)`.
+struct SoftmaxGrad(SoftmaxOp);
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "softmax-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let y = contiguous_f32(s1, l1, "softmax-grad")?;
+        let dy = contiguous_f32(s2, l2, "softmax-grad")?;
+        let d = self.0.d;
+        let mut out = Vec::with_capacity(y.len());
+        for (yr, gr) in y.chunks_exact(d).zip(dy.chunks_exact(d)) {
+            let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
+            out.extend(yr.iter().zip(gr).map(|(&a, &b)| a * (b - dot)));
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension, one pass forward and one backward.
+pub fn softmax_last_dim(x: &Tensor) -> candle_core::Result<Tensor> {
+    let d = x.dim(candle_core::D::Minus1)?;
+    if x.dtype() != DType::F32 {
+        return candle_nn::ops::softmax(x, candle_core::D::Minus1);
+    }
+    x.contiguous()?.apply_op1(SoftmaxOp { d })
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::{Device, Tensor, Var};
@@ -586,7 +813,7 @@ mod tests {
                 x.as_tensor().broadcast_add(v.as_tensor())?,
             ),
             (
-                mul_rows(x.as_tensor(), v.as_tensor())?,
+                row_op(x.as_tensor(), v.as_tensor(), RowOp::Mul)?,
                 x.as_tensor().broadcast_mul(v.as_tensor())?,
             ),
         ] {
@@ -599,6 +826,46 @@ mod tests {
                 assert!(max_diff(a, b) < 1e-5);
             }
         }
+        Ok(())
+    }
+
+    /// Layer norm and softmax against the primitive compositions they replace, values and
+    /// gradients (input, weight, bias).
+    #[test]
+    fn layer_norm_and_softmax_match_primitives() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (3, 5, 7), &dev)? + 0.5)?)?;
+        let wt = Var::from_tensor(&Tensor::randn(1f32, 0.3, 7, &dev)?)?;
+        let bs = Var::from_tensor(&Tensor::randn(0f32, 0.3, 7, &dev)?)?;
+        let ours = layer_norm(x.as_tensor(), wt.as_tensor(), bs.as_tensor(), 1e-5)?;
+        let t = x.as_tensor();
+        let xc = t.broadcast_sub(&t.mean_keepdim(2)?)?;
+        let theirs = xc
+            .broadcast_div(&(xc.sqr()?.mean_keepdim(2)? + 1e-5)?.sqrt()?)?
+            .broadcast_mul(wt.as_tensor())?
+            .broadcast_add(bs.as_tensor())?;
+        assert!(max_diff(&ours, &theirs) < 1e-5, "layer norm values");
+        let up = Tensor::randn(0f32, 1.0, (3, 5, 7), &dev)?;
+        let ga = (&ours * &up)?.sum_all()?.backward()?;
+        let gb = (&theirs * &up)?.sum_all()?.backward()?;
+        for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bs)] {
+            let (a, b) = (
+                ga.get(v.as_tensor()).expect(name),
+                gb.get(v.as_tensor()).expect(name),
+            );
+            assert_eq!(a.dims(), b.dims(), "{name}");
+            assert!(max_diff(a, b) < 1e-4, "layer norm {name} gradient");
+        }
+        let ours = softmax_last_dim(x.as_tensor())?;
+        let theirs = candle_nn::ops::softmax(x.as_tensor(), candle_core::D::Minus1)?;
+        assert!(max_diff(&ours, &theirs) < 1e-6, "softmax values");
+        let ga = (&ours * &up)?.sum_all()?.backward()?;
+        let gb = (&theirs * &up)?.sum_all()?.backward()?;
+        let (a, b) = (
+            ga.get(x.as_tensor()).expect("gradient"),
+            gb.get(x.as_tensor()).expect("gradient"),
+        );
+        assert!(max_diff(a, b) < 1e-5, "softmax gradient");
         Ok(())
     }
 }
