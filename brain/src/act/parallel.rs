@@ -108,8 +108,11 @@ pub struct PartsLoss {
 }
 
 impl Act {
-    /// [`Act::predict`] with the batch split over up to `workers` threads; the same result
-    /// (inference has no randomness).
+    /// [`Act::predict`] with the work split over up to `workers` threads; the same result
+    /// (inference has no randomness). A batch of at least `workers` samples is split by
+    /// sample; a smaller one (a single robot) has its camera images split instead — the
+    /// backbone runs on the images in parts, the transformer on the calling thread — so
+    /// that batch 1 uses more than one core too.
     pub fn predict_parallel(
         &self,
         state: &Tensor,
@@ -117,9 +120,22 @@ impl Act {
         language: Option<&Tensor>,
         workers: usize,
     ) -> Result<Tensor, BrainError> {
-        let ranges = split(state.dim(0)?, workers);
-        if ranges.len() <= 1 {
-            return self.predict(state, images, language);
+        let b = state.dim(0)?;
+        let ranges = split(b, workers);
+        if ranges.len() <= 1 || b < workers {
+            let cams = self.config().cameras;
+            let image_parts = split(b * cams, workers);
+            if image_parts.len() <= 1 {
+                return self.predict(state, images, language);
+            }
+            self.check_obs(state, images, language)?;
+            let (h, w) = (self.config().image_height, self.config().image_width);
+            let flat = images.reshape((b * cams, 3, h, w))?;
+            let features = run_parts(&image_parts, |start, len| {
+                Ok(self.image_features(&flat.narrow(0, start, len)?)?)
+            })?;
+            let features = Tensor::cat(&features, 0)?;
+            return self.predict_with_features(state, images, Some(&features), language);
         }
         let chunks = run_parts(&ranges, |start, len| {
             let lang = match language {

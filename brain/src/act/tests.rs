@@ -721,6 +721,34 @@ fn parallel_predict_equals_one_pass() {
     assert_eq!(one.dims(), three.dims());
     let diff = max_abs_diff(&one, &three);
     assert!(diff < 1e-5, "max difference {diff}");
+    // Fewer samples than workers: the camera images are split instead (batch 1's two images
+    // one per worker; batch 2's four over four workers), still the single pass.
+    for (b, workers) in [(1, 2), (2, 4)] {
+        let x = batch_of(&cfg, b);
+        let one = act
+            .predict(&x.state, &x.images, x.language.as_ref())
+            .unwrap();
+        let split = act
+            .predict_parallel(&x.state, &x.images, x.language.as_ref(), workers)
+            .unwrap();
+        assert_eq!(one.dims(), split.dims());
+        let diff = max_abs_diff(&one, &split);
+        assert!(
+            diff < 1e-5,
+            "batch {b}, {workers} workers: max difference {diff}"
+        );
+    }
+    // A wrong image shape is refused with the shape message, not a reshape error.
+    let x = batch_of(&cfg, 1);
+    let err = act
+        .predict_parallel(
+            &x.state,
+            &x.images.narrow(1, 0, 1).unwrap(),
+            x.language.as_ref(),
+            2,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("images"), "{err}");
 }
 
 /// The validation loss (no randomness) and every gradient computed in parts equal those of
