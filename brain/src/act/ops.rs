@@ -37,6 +37,34 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> candle_core::R
     Ok(&data[start..end])
 }
 
+/// The three inputs of a [`CustomOp3`], each f32 and contiguous.
+fn three_f32<'a>(
+    (s1, l1): (&'a CpuStorage, &Layout),
+    (s2, l2): (&'a CpuStorage, &Layout),
+    (s3, l3): (&'a CpuStorage, &Layout),
+    op: &str,
+) -> candle_core::Result<(&'a [f32], &'a [f32], &'a [f32])> {
+    Ok((
+        contiguous_f32(s1, l1, op)?,
+        contiguous_f32(s2, l2, op)?,
+        contiguous_f32(s3, l3, op)?,
+    ))
+}
+
+/// The gradients of a custom op with three inputs.
+type Grads3 = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
+
+/// A norm's gradients packed in one vector `[dx, dweight, dbias]` (as [`GroupNormGrad`] and
+/// [`LayerNormGrad`] compute them) → the three gradients, shaped as `x`, `weight`, `weight`.
+fn unpack_norm_grads(packed: &Tensor, x: &Tensor, w: &Tensor) -> candle_core::Result<Grads3> {
+    let (len, c) = (x.elem_count(), w.elem_count());
+    Ok((
+        Some(packed.narrow(0, 0, len)?.reshape(x.shape())?),
+        Some(packed.narrow(0, len, c)?.reshape(w.shape())?),
+        Some(packed.narrow(0, len + c, c)?.reshape(w.shape())?),
+    ))
+}
+
 /// The geometry of one convolution's columns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct Im2Col {
@@ -336,9 +364,7 @@ impl CustomOp3 for GroupNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, "group-norm")?;
-        let w = contiguous_f32(s2, l2, "group-norm")?;
-        let b = contiguous_f32(s3, l3, "group-norm")?;
+        let (x, w, b) = three_f32((s1, l1), (s2, l2), (s3, l3), "group-norm")?;
         let mut out = vec![0f32; x.len()];
         for g in 0..self.groups {
             for smp in 0..self.n {
@@ -362,14 +388,9 @@ impl CustomOp3 for GroupNormOp {
         _b: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> candle_core::Result<Grads3> {
         let packed = x.apply_op3_no_bwd(w, &grad.contiguous()?, &GroupNormGrad(*self))?;
-        let len = x.elem_count();
-        Ok((
-            Some(packed.narrow(0, 0, len)?.reshape(x.shape())?),
-            Some(packed.narrow(0, len, self.c)?.reshape(w.shape())?),
-            Some(packed.narrow(0, len + self.c, self.c)?.reshape(w.shape())?),
-        ))
+        unpack_norm_grads(&packed, x, w)
     }
 }
 
@@ -392,9 +413,7 @@ impl CustomOp3 for GroupNormGrad {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = &self.0;
-        let x = contiguous_f32(s1, l1, "group-norm-grad")?;
-        let w = contiguous_f32(s2, l2, "group-norm-grad")?;
-        let dy = contiguous_f32(s3, l3, "group-norm-grad")?;
+        let (x, w, dy) = three_f32((s1, l1), (s2, l2), (s3, l3), "group-norm-grad")?;
         let len = x.len();
         let mut out = vec![0f32; len + 2 * op.c];
         let (dx, rest) = out.split_at_mut(len);
@@ -507,9 +526,7 @@ impl CustomOp3 for LayerNormOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, "layer-norm")?;
-        let w = contiguous_f32(s2, l2, "layer-norm")?;
-        let b = contiguous_f32(s3, l3, "layer-norm")?;
+        let (x, w, b) = three_f32((s1, l1), (s2, l2), (s3, l3), "layer-norm")?;
         self.check(x, w, b)?;
         let mut out = Vec::with_capacity(x.len());
         for row in x.chunks_exact(self.d) {
@@ -530,16 +547,11 @@ impl CustomOp3 for LayerNormOp {
         _b: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
-    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> candle_core::Result<Grads3> {
         let packed =
             x.contiguous()?
                 .apply_op3_no_bwd(w, &grad.contiguous()?, &LayerNormGrad(*self))?;
-        let len = x.elem_count();
-        Ok((
-            Some(packed.narrow(0, 0, len)?.reshape(x.shape())?),
-            Some(packed.narrow(0, len, self.d)?.reshape(w.shape())?),
-            Some(packed.narrow(0, len + self.d, self.d)?.reshape(w.shape())?),
-        ))
+        unpack_norm_grads(&packed, x, w)
     }
 }
 
@@ -563,9 +575,7 @@ impl CustomOp3 for LayerNormGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = &self.0;
         let d = op.d;
-        let x = contiguous_f32(s1, l1, "layer-norm-grad")?;
-        let w = contiguous_f32(s2, l2, "layer-norm-grad")?;
-        let dy = contiguous_f32(s3, l3, "layer-norm-grad")?;
+        let (x, w, dy) = three_f32((s1, l1), (s2, l2), (s3, l3), "layer-norm-grad")?;
         op.check(x, w, w)?;
         let len = x.len();
         let mut out = vec![0f32; len + 2 * d];
