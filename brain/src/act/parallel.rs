@@ -107,12 +107,19 @@ pub struct PartsLoss {
     pub kl: f32,
 }
 
+/// The smallest camera image (pixels) whose backbone pass is worth splitting over threads
+/// at a batch smaller than the worker count. Measured (session 14, batch 1, 2 workers,
+/// interleaved in one process): the `cpu` config's 64×64 images 5–7 % slower split (waking
+/// the workers and joining the parts cost more than half of a ~1 ms backbone pass saves);
+/// the `paper` config's 240×320 ResNet-18 563 → 409 ms.
+pub const SPLIT_MIN_PIXELS: usize = 128 * 128;
+
 impl Act {
     /// [`Act::predict`] with the work split over up to `workers` threads; the same result
     /// (inference has no randomness). A batch of at least `workers` samples is split by
-    /// sample; a smaller one (a single robot) has its camera images split instead — the
-    /// backbone runs on the images in parts, the transformer on the calling thread — so
-    /// that batch 1 uses more than one core too.
+    /// sample; a smaller one (a single robot) with images of at least [`SPLIT_MIN_PIXELS`] has
+    /// its camera images split instead — the backbone runs on the images in parts, the
+    /// transformer on the calling thread — so that batch 1 uses more than one core too.
     pub fn predict_parallel(
         &self,
         state: &Tensor,
@@ -123,14 +130,13 @@ impl Act {
         let b = state.dim(0)?;
         let ranges = split(b, workers);
         if ranges.len() <= 1 || b < workers {
-            let cams = self.config().cameras;
-            let image_parts = split(b * cams, workers);
-            if image_parts.len() <= 1 {
+            let c = self.config();
+            let image_parts = split(b * c.cameras, workers);
+            if image_parts.len() <= 1 || c.image_height * c.image_width < SPLIT_MIN_PIXELS {
                 return self.predict(state, images, language);
             }
             self.check_obs(state, images, language)?;
-            let (h, w) = (self.config().image_height, self.config().image_width);
-            let flat = images.reshape((b * cams, 3, h, w))?;
+            let flat = images.reshape((b * c.cameras, 3, c.image_height, c.image_width))?;
             let features = run_parts(&image_parts, |start, len| {
                 Ok(self.image_features(&flat.narrow(0, start, len)?)?)
             })?;

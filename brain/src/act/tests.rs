@@ -721,8 +721,13 @@ fn parallel_predict_equals_one_pass() {
     assert_eq!(one.dims(), three.dims());
     let diff = max_abs_diff(&one, &three);
     assert!(diff < 1e-5, "max difference {diff}");
-    // Fewer samples than workers: the camera images are split instead (batch 1's two images
-    // one per worker; batch 2's four over four workers), still the single pass.
+    // Fewer samples than workers, images large enough: the camera images are split instead
+    // (batch 1's two images one per worker; batch 2's four over four workers), still the
+    // single pass.
+    let mut cfg = tiny(8);
+    (cfg.image_height, cfg.image_width) = (128, 128);
+    assert!(cfg.image_height * cfg.image_width >= crate::act::parallel::SPLIT_MIN_PIXELS);
+    let (_, act) = build(&cfg);
     for (b, workers) in [(1, 2), (2, 4)] {
         let x = batch_of(&cfg, b);
         let one = act
