@@ -54,8 +54,23 @@ fn three_f32<'a>(
 /// The gradients of a custom op with three inputs.
 type Grads3 = (Option<Tensor>, Option<Tensor>, Option<Tensor>);
 
-/// A norm's gradients packed in one vector `[dx, dweight, dbias]` (as [`GroupNormGrad`] and
-/// [`LayerNormGrad`] compute them) → the three gradients, shaped as `x`, `weight`, `weight`.
+/// A norm's gradients packed in one vector `[dx (len), dweight (c), dbias (c)]`, the result
+/// of [`GroupNormGrad`] and [`LayerNormGrad`]: `fill(dx, dweight, dbias)` writes them into
+/// zeroed parts. [`unpack_norm_grads`] reads them back.
+fn pack_norm_grads(
+    len: usize,
+    c: usize,
+    fill: impl FnOnce(&mut [f32], &mut [f32], &mut [f32]),
+) -> (CpuStorage, Shape) {
+    let mut out = vec![0f32; len + 2 * c];
+    let (dx, rest) = out.split_at_mut(len);
+    let (dw, db) = rest.split_at_mut(c);
+    fill(dx, dw, db);
+    (CpuStorage::F32(out), Shape::from(len + 2 * c))
+}
+
+/// The packed gradients of [`pack_norm_grads`] → the three gradients, shaped as `x`,
+/// `weight`, `weight`.
 fn unpack_norm_grads(packed: &Tensor, x: &Tensor, w: &Tensor) -> candle_core::Result<Grads3> {
     let (len, c) = (x.elem_count(), w.elem_count());
     Ok((
@@ -414,42 +429,39 @@ impl CustomOp3 for GroupNormGrad {
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let op = &self.0;
         let (x, w, dy) = three_f32((s1, l1), (s2, l2), (s3, l3), "group-norm-grad")?;
-        let len = x.len();
-        let mut out = vec![0f32; len + 2 * op.c];
-        let (dx, rest) = out.split_at_mut(len);
-        let (dw, db) = rest.split_at_mut(op.c);
         let m = ((op.c / op.groups) * op.hw).max(1) as f32;
-        for g in 0..op.groups {
-            for smp in 0..op.n {
-                let (mean, rstd) = op.stats(x, g, smp);
-                // Σ dx̂ and Σ dx̂·x̂ over the group, dx̂ = dy·weight.
-                let (mut s1, mut s2) = (0f32, 0f32);
-                for (c, o) in op.rows(g, smp) {
-                    let (mut sw, mut sb) = (0f32, 0f32);
-                    for (&v, &d) in x[o..o + op.hw].iter().zip(&dy[o..o + op.hw]) {
-                        let xh = (v - mean) * rstd;
-                        sw += d * xh;
-                        sb += d;
+        Ok(pack_norm_grads(x.len(), op.c, |dx, dw, db| {
+            for g in 0..op.groups {
+                for smp in 0..op.n {
+                    let (mean, rstd) = op.stats(x, g, smp);
+                    // Σ dx̂ and Σ dx̂·x̂ over the group, dx̂ = dy·weight.
+                    let (mut s1, mut s2) = (0f32, 0f32);
+                    for (c, o) in op.rows(g, smp) {
+                        let (mut sw, mut sb) = (0f32, 0f32);
+                        for (&v, &d) in x[o..o + op.hw].iter().zip(&dy[o..o + op.hw]) {
+                            let xh = (v - mean) * rstd;
+                            sw += d * xh;
+                            sb += d;
+                        }
+                        dw[c] += sw;
+                        db[c] += sb;
+                        s1 += sb * w[c];
+                        s2 += sw * w[c];
                     }
-                    dw[c] += sw;
-                    db[c] += sb;
-                    s1 += sb * w[c];
-                    s2 += sw * w[c];
-                }
-                let (k1, k2) = (s1 / m, s2 / m);
-                for (c, o) in op.rows(g, smp) {
-                    let rows = dx[o..o + op.hw]
-                        .iter_mut()
-                        .zip(&x[o..o + op.hw])
-                        .zip(&dy[o..o + op.hw]);
-                    for ((d, &v), &gy) in rows {
-                        let xh = (v - mean) * rstd;
-                        *d = rstd * (gy * w[c] - k1 - xh * k2);
+                    let (k1, k2) = (s1 / m, s2 / m);
+                    for (c, o) in op.rows(g, smp) {
+                        let rows = dx[o..o + op.hw]
+                            .iter_mut()
+                            .zip(&x[o..o + op.hw])
+                            .zip(&dy[o..o + op.hw]);
+                        for ((d, &v), &gy) in rows {
+                            let xh = (v - mean) * rstd;
+                            *d = rstd * (gy * w[c] - k1 - xh * k2);
+                        }
                     }
                 }
             }
-        }
-        Ok((CpuStorage::F32(out), Shape::from(len + 2 * op.c)))
+        }))
     }
 }
 
@@ -497,15 +509,17 @@ impl LayerNormOp {
         (mean, 1.0 / (var + self.eps).sqrt())
     }
 
-    fn check(&self, x: &[f32], w: &[f32], b: &[f32]) -> candle_core::Result<()> {
-        if self.d == 0 || !x.len().is_multiple_of(self.d) || w.len() != self.d || b.len() != self.d
+    /// `x` is rows of `d` and each of `affine` (weight, bias) is `d` long.
+    fn check(&self, x: &[f32], affine: &[&[f32]]) -> candle_core::Result<()> {
+        if self.d == 0
+            || !x.len().is_multiple_of(self.d)
+            || affine.iter().any(|v| v.len() != self.d)
         {
             return Err(candle_core::Error::Msg(format!(
-                "layer norm: {} values in rows of {} with weight {} and bias {}",
+                "layer norm: {} values in rows of {} with affine parameters of {:?} values",
                 x.len(),
                 self.d,
-                w.len(),
-                b.len()
+                affine.iter().map(|v| v.len()).collect::<Vec<_>>()
             )));
         }
         Ok(())
@@ -527,7 +541,7 @@ impl CustomOp3 for LayerNormOp {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (x, w, b) = three_f32((s1, l1), (s2, l2), (s3, l3), "layer-norm")?;
-        self.check(x, w, b)?;
+        self.check(x, &[w, b])?;
         let mut out = Vec::with_capacity(x.len());
         for row in x.chunks_exact(self.d) {
             let (mean, rstd) = self.stats(row);
@@ -576,35 +590,39 @@ impl CustomOp3 for LayerNormGrad {
         let op = &self.0;
         let d = op.d;
         let (x, w, dy) = three_f32((s1, l1), (s2, l2), (s3, l3), "layer-norm-grad")?;
-        op.check(x, w, w)?;
-        let len = x.len();
-        let mut out = vec![0f32; len + 2 * d];
-        let (dx, rest) = out.split_at_mut(len);
-        let (dw, db) = rest.split_at_mut(d);
-        let mut xhat = vec![0f32; d];
-        for ((row, g), dxr) in x
-            .chunks_exact(d)
-            .zip(dy.chunks_exact(d))
-            .zip(dx.chunks_exact_mut(d))
-        {
-            let (mean, rstd) = op.stats(row);
-            // Σ dx̂ and Σ dx̂·x̂ over the row, dx̂ = dy·weight.
-            let (mut s1, mut s2) = (0f32, 0f32);
-            for i in 0..d {
-                let xh = (row[i] - mean) * rstd;
-                xhat[i] = xh;
-                let gh = g[i] * w[i];
-                s1 += gh;
-                s2 += gh * xh;
-                dw[i] += g[i] * xh;
-                db[i] += g[i];
-            }
-            let (k1, k2) = (s1 / d as f32, s2 / d as f32);
-            for i in 0..d {
-                dxr[i] = rstd * (g[i] * w[i] - k1 - xhat[i] * k2);
-            }
+        op.check(x, &[w])?;
+        if dy.len() != x.len() {
+            return Err(candle_core::Error::Msg(format!(
+                "layer-norm-grad: {} gradient values for {} inputs",
+                dy.len(),
+                x.len()
+            )));
         }
-        Ok((CpuStorage::F32(out), Shape::from(len + 2 * d)))
+        let mut xhat = vec![0f32; d];
+        Ok(pack_norm_grads(x.len(), d, |dx, dw, db| {
+            for ((row, g), dxr) in x
+                .chunks_exact(d)
+                .zip(dy.chunks_exact(d))
+                .zip(dx.chunks_exact_mut(d))
+            {
+                let (mean, rstd) = op.stats(row);
+                // Σ dx̂ and Σ dx̂·x̂ over the row, dx̂ = dy·weight.
+                let (mut s1, mut s2) = (0f32, 0f32);
+                for i in 0..d {
+                    let xh = (row[i] - mean) * rstd;
+                    xhat[i] = xh;
+                    let gh = g[i] * w[i];
+                    s1 += gh;
+                    s2 += gh * xh;
+                    dw[i] += g[i] * xh;
+                    db[i] += g[i];
+                }
+                let (k1, k2) = (s1 / d as f32, s2 / d as f32);
+                for i in 0..d {
+                    dxr[i] = rstd * (g[i] * w[i] - k1 - xhat[i] * k2);
+                }
+            }
+        }))
     }
 }
 
@@ -696,9 +714,6 @@ impl CustomOp2 for SoftmaxGrad {
 /// Softmax over the last dimension, one pass forward and one backward.
 pub fn softmax_last_dim(x: &Tensor) -> candle_core::Result<Tensor> {
     let d = x.dim(candle_core::D::Minus1)?;
-    if x.dtype() != DType::F32 {
-        return candle_nn::ops::softmax(x, candle_core::D::Minus1);
-    }
     x.contiguous()?.apply_op1(SoftmaxOp { d })
 }
 

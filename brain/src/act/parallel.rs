@@ -17,6 +17,7 @@
 use candle_core::Tensor;
 use candle_core::Var;
 use candle_core::backprop::GradStore;
+use rayon::prelude::*;
 
 use super::model::{Act, Batch, LossScale, unpadded_elements};
 use crate::BrainError;
@@ -71,8 +72,9 @@ fn pool(workers: usize) -> Result<&'static rayon::ThreadPool, BrainError> {
     .map_err(|e| BrainError::Config(format!("cannot start the data-parallel workers: {e}")))
 }
 
-/// Runs `f` on every range concurrently on the worker threads and returns the results in
-/// range order; the first error wins.
+/// Runs `f` on every range concurrently on the worker threads (one range per task) and
+/// returns the results in range order; the first error wins, and a part that panics is an
+/// error, not a crash of the caller.
 fn run_parts<T: Send>(
     ranges: &[(usize, usize)],
     f: impl Fn(usize, usize) -> Result<T, BrainError> + Sync,
@@ -80,22 +82,20 @@ fn run_parts<T: Send>(
     if let [(start, len)] = ranges {
         return Ok(vec![f(*start, *len)?]);
     }
-    let f = &f;
-    let mut out: Vec<Option<Result<T, BrainError>>> = (0..ranges.len()).map(|_| None).collect();
-    pool(ranges.len())?.scope(|scope| {
-        for (slot, &(start, len)) in out.iter_mut().zip(ranges) {
-            scope.spawn(move |_| *slot = Some(f(start, len)));
-        }
-    });
-    out.into_iter()
-        .map(|r| {
-            r.unwrap_or_else(|| {
-                Err(BrainError::Config(
-                    "a data-parallel worker did not finish".into(),
-                ))
+    pool(ranges.len())?.install(|| {
+        ranges
+            .par_iter()
+            .with_max_len(1)
+            .map(|&(start, len)| {
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(start, len)))
+                    .unwrap_or_else(|_| {
+                        Err(BrainError::Config(
+                            "a data-parallel worker thread panicked".into(),
+                        ))
+                    })
             })
-        })
-        .collect()
+            .collect()
+    })
 }
 
 /// Training loss figures of a whole batch computed in parts.
