@@ -190,9 +190,11 @@ class Act(nn.Module):
         feat = self.img_proj(self.backbone(images.reshape(b * cams, 3, h, w)))
         img = feat.view(b, cams, d, -1).transpose(2, 3).reshape(b, -1, d)
         tokens = [self.latent_proj(z)[:, None], self.state_proj(state)[:, None]]
+        lang_tok = None
         if self.language_proj is not None:
             l = language * language.shape[-1] ** 0.5 / language.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            tokens.append(self.language_proj(l)[:, None])
+            lang_tok = self.language_proj(l)[:, None]
+            tokens.append(lang_tok)
         x = torch.cat(tokens + [img], 1)
         img_pos = (self.img_pos[None] + self.camera_embed).reshape(-1, d)
         pos = torch.cat([self.pos_1d, img_pos], 0)[None]
@@ -200,6 +202,8 @@ class Act(nn.Module):
             x = layer(x, pos)
         qpos = self.queries[None]
         y = qpos.expand(b, -1, -1)  # the decoder input is the learned queries (as the Rust model)
+        if lang_tok is not None and self.c.get("language_in_queries", False):
+            y = y + lang_tok  # the instruction in every query too (the cpu config)
         for layer in self.decoder:
             y = layer(y, x, pos, qpos)
         return self.action_head(self.decoder_norm(y))

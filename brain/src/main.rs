@@ -178,6 +178,11 @@ enum Command {
         /// serving), so that at rest it can tell when the demonstrations moved on
         #[arg(long)]
         elapsed_time: bool,
+        /// Add the instruction's token to every action query of the decoder too, not only to
+        /// the encoder's tokens, so each predicted action sees the instruction directly.
+        /// Default: the config's (`cpu`: true, `paper`: false, as in the paper)
+        #[arg(long, value_name = "BOOL")]
+        language_in_queries: Option<bool>,
     },
     /// Which text encoders are available here, and from where.
     Encoders,
@@ -367,6 +372,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cameras,
             history_frames,
             elapsed_time,
+            language_in_queries,
             velocity_noise,
             torque_noise,
             angle_noise,
@@ -387,6 +393,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             if let Some(chunk) = chunk {
                 act.chunk = chunk;
+            }
+            if let Some(on) = language_in_queries {
+                act.language_in_queries = on;
             }
             let enc = text::load(&encoder.config())?;
             let mut cache = EmbeddingCache::new(enc);

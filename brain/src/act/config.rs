@@ -86,6 +86,12 @@ pub struct ActConfig {
     pub action_dim: usize,
     /// Size of the language embedding L; 0 = no language token (Bi-ACT).
     pub language_dim: usize,
+    /// Also add the projected language token to every decoder query (the decoder's input),
+    /// not only to the encoder's tokens, so that each action of the chunk sees the
+    /// instruction directly (on in `cpu`, off in `paper`, which keeps the paper's wiring).
+    /// `false` in checkpoints written before the field existed.
+    #[serde(default)]
+    pub language_in_queries: bool,
 }
 
 impl Default for ActConfig {
@@ -120,6 +126,7 @@ impl ActConfig {
             state_dim: 0,
             action_dim: 0,
             language_dim: 0,
+            language_in_queries: false,
         }
     }
 
@@ -142,6 +149,13 @@ impl ActConfig {
     /// L1. The backbone is `Narrow [16, 32, 64]`
     /// on 64×64 images: stride 16, so each camera gives 4×4 = 16 image tokens; the language
     /// token is one of only a few dozen tokens and so keeps a large share of the attention.
+    ///
+    /// `language_in_queries` is on: the language token is also added to every decoder query.
+    /// With it only in the encoder, whether a 3000-step training reads the instruction at all
+    /// was a matter of the seed: on the demo's 3 + 3 demonstrations (`hashed`, validation
+    /// pair's grasp onsets, seeds 0, 1, 2) the predicted grip was 0.054 / 0.054, 0.020 / 0.078
+    /// and 0.051 / 0.051 N·m soft / strong; with it 0.032 / 0.066, 0.022 / 0.068 and
+    /// 0.023 / 0.071.
     pub fn cpu() -> Self {
         Self {
             hidden: 128,
@@ -166,6 +180,7 @@ impl ActConfig {
             state_dim: 0,
             action_dim: 0,
             language_dim: 0,
+            language_in_queries: true,
         }
     }
 

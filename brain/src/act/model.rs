@@ -327,8 +327,11 @@ impl Act {
             self.latent_proj.forward(z)?.unsqueeze(1)?,
             self.state_proj.forward(state)?.unsqueeze(1)?,
         ];
+        let mut language_token = None;
         if let (Some(p), Some(l)) = (&self.language_proj, language) {
-            tokens.push(p.forward(&rms_normalised(l)?)?.unsqueeze(1)?);
+            let t = p.forward(&rms_normalised(l)?)?.unsqueeze(1)?;
+            tokens.push(t.clone());
+            language_token = Some(t);
         }
         let mut positions = vec![self.pos_1d.clone()];
         if let Some(v) = &self.vision {
@@ -364,7 +367,10 @@ impl Act {
         // The decoder's input is the learned queries themselves (DETR/ACT feed zeros; with
         // zeros the first layer's value projection gets no gradient at all).
         let query_pos = self.queries.unsqueeze(0)?;
-        let tgt = query_pos.broadcast_as((b, c.chunk, d))?.contiguous()?;
+        let tgt = match &language_token {
+            Some(l) if c.language_in_queries => query_pos.broadcast_add(l)?,
+            _ => query_pos.broadcast_as((b, c.chunk, d))?.contiguous()?,
+        };
         let y = self
             .decoder
             .forward(&tgt, &memory, &pos, &query_pos, train)?;

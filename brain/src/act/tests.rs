@@ -34,6 +34,7 @@ fn tiny(language_dim: usize) -> ActConfig {
         state_dim: 6,
         action_dim: 6,
         language_dim,
+        language_in_queries: false,
     }
 }
 
@@ -244,6 +245,35 @@ fn language_changes_the_prediction() {
     assert_eq!(to_vec(&p_soft), to_vec(&again));
 }
 
+/// `language_in_queries` adds no parameters; on the same weights it changes what the decoder
+/// sees when there is language (so the prediction), and nothing when there is none.
+#[test]
+fn language_in_queries_feeds_the_decoder_on_the_same_weights() {
+    for language_dim in [8, 0] {
+        let cfg = tiny(language_dim);
+        let (varmap, plain) = build(&cfg);
+        let n_vars = varmap.all_vars().len();
+        let mut with = cfg.clone();
+        with.language_in_queries = true;
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        let direct = Act::new(&with, vb).unwrap();
+        assert_eq!(varmap.all_vars().len(), n_vars, "no new parameters");
+        let b = batch(&cfg);
+        let p_plain = plain
+            .predict(&b.state, &b.images, b.language.as_ref())
+            .unwrap();
+        let p_direct = direct
+            .predict(&b.state, &b.images, b.language.as_ref())
+            .unwrap();
+        let diff = max_abs_diff(&p_plain, &p_direct);
+        if language_dim > 0 {
+            assert!(diff > 1e-4, "the flag changed nothing ({diff})");
+        } else {
+            assert_eq!(diff, 0.0, "without language the flag must do nothing");
+        }
+    }
+}
+
 #[test]
 fn wrong_inputs_are_rejected_clearly() {
     let (_, with) = build(&tiny(8));
@@ -344,6 +374,8 @@ fn config_serde_round_trip() {
     // Missing fields take the cpu defaults; unknown fields are refused.
     let partial: ActConfig = serde_json::from_str(r#"{"hidden": 64}"#).unwrap();
     assert_eq!(partial.hidden, 64);
+    // A checkpoint from before `language_in_queries` existed keeps the old wiring.
+    assert!(!partial.language_in_queries);
     assert_eq!(partial.heads, ActConfig::cpu().heads);
     assert!(serde_json::from_str::<ActConfig>(r#"{"hiden": 64}"#).is_err());
     let r: ActConfig = serde_json::from_str(r#"{"backbone": "ResNet18"}"#).unwrap();
@@ -389,6 +421,13 @@ fn assert_all_gradients(cfg: &ActConfig) {
 #[test]
 fn every_parameter_gets_a_gradient_narrow_with_language() {
     assert_all_gradients(&tiny(8));
+}
+
+#[test]
+fn every_parameter_gets_a_gradient_with_language_in_queries() {
+    let mut cfg = tiny(8);
+    cfg.language_in_queries = true;
+    assert_all_gradients(&cfg);
 }
 
 #[test]
