@@ -160,6 +160,14 @@ enum Command {
         /// demonstrations instead of drifting from wherever it finds itself (0 = none).
         #[arg(long, default_value_t = 0.0)]
         angle_noise: f32,
+        /// Noise (σ, rad) on the grippers' observed angles only, their relative targets
+        /// re-measured (0 = none)
+        #[arg(long, default_value_t = 0.0, value_name = "RAD")]
+        gripper_angle_noise: f32,
+        /// Noise (σ, N·m) on the grippers' observed torques only, so that a held grip's force
+        /// comes from the instruction rather than from reading itself back (0 = none)
+        #[arg(long, default_value_t = 0.0, value_name = "NM")]
+        gripper_torque_noise: f32,
         /// Learning-rate schedule over --steps: `cosine` warms up, then decays to zero at the
         /// last step (removes the drift that a constant rate's noisy last steps leave)
         #[arg(long, value_enum, default_value_t = LrSchedule::default())]
@@ -376,6 +384,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             velocity_noise,
             torque_noise,
             angle_noise,
+            gripper_angle_noise,
+            gripper_torque_noise,
             lr_schedule,
         } => {
             let mut act = match config {
@@ -461,6 +471,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 velocity_noise,
                 torque_noise,
                 angle_noise_rad: angle_noise,
+                gripper_angle_noise_rad: gripper_angle_noise,
+                gripper_torque_noise_nm: gripper_torque_noise,
                 lr_schedule,
                 workers,
                 ..TrainConfig::default()

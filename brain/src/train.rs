@@ -68,6 +68,15 @@ pub struct TrainConfig {
     /// (session 9; with absolute velocities and grippers and velocity noise 0.5): 0.03 made
     /// joints 2–3 follow the demonstrations' reach; nothing was picked with or without it.
     pub angle_noise_rad: f32,
+    /// Noise on the *grippers'* observed angles only [rad, σ], their relative targets
+    /// re-measured as with [`TrainConfig::angle_noise_rad`]; the arm joints untouched. 0 = none.
+    pub gripper_angle_noise_rad: f32,
+    /// Noise on the *grippers'* observed torques only [N·m, σ], the targets unchanged. During
+    /// a hold the demonstrations' next grip torque equals the observed one, so a policy can
+    /// learn "keep the force you feel" (any gain below 1 in closed loop then lets the grip
+    /// decay); with a reading this noisy the best prediction shrinks towards the instruction's
+    /// own force level, which is then where the closed loop settles. 0 = none.
+    pub gripper_torque_noise_nm: f32,
     /// How the learning rate changes over the `steps` of a training run.
     pub lr_schedule: LrSchedule,
     /// Data-parallel workers: each batch is split into this many parts, each forward and
@@ -90,6 +99,8 @@ impl Default for TrainConfig {
             velocity_noise: 0.0,
             torque_noise: 0.0,
             angle_noise_rad: 0.0,
+            gripper_angle_noise_rad: 0.0,
+            gripper_torque_noise_nm: 0.0,
             lr_schedule: LrSchedule::default(),
             workers: 1,
         }
@@ -139,6 +150,45 @@ fn perturb(values: &mut [f32], sigma: f32, rng: &mut impl rand::Rng) {
     }
     for v in values {
         *v += sigma * standard_normal(rng) as f32;
+    }
+}
+
+/// The training-time observation noise of `cfg` on one sample of a robot with `dof` joints
+/// (`grippers` their indices): velocity and torque noise on every joint (normalised units,
+/// targets unchanged), angle noise on every joint and gripper angle noise on the grippers
+/// (relative targets re-measured, [`Sample::shift_state`]), gripper torque noise [N·m] on the
+/// grippers' torques.
+fn add_training_noise(
+    s: &mut Sample,
+    cfg: &TrainConfig,
+    norm: &crate::dataset::Normalization,
+    dof: usize,
+    grippers: &[usize],
+    rng: &mut ChaCha8Rng,
+) {
+    for (first, sigma) in [(dof, cfg.velocity_noise), (2 * dof, cfg.torque_noise)] {
+        if sigma > 0.0 {
+            let mut noise = vec![0.0; dof];
+            perturb(&mut noise, sigma, rng);
+            s.add_observed_noise(first, &noise);
+        }
+    }
+    if cfg.angle_noise_rad > 0.0 {
+        for i in 0..dof {
+            let e = cfg.angle_noise_rad * standard_normal(rng) as f32;
+            s.shift_state(norm, i, e);
+        }
+    }
+    for &g in grippers {
+        if cfg.gripper_angle_noise_rad > 0.0 {
+            let e = cfg.gripper_angle_noise_rad * standard_normal(rng) as f32;
+            s.shift_state(norm, g, e);
+        }
+        if cfg.gripper_torque_noise_nm > 0.0 {
+            let i = 2 * dof + g;
+            let e = cfg.gripper_torque_noise_nm * standard_normal(rng) as f32;
+            s.add_observed_noise(i, &[e / norm.state_std[i]]);
+        }
     }
 }
 
@@ -378,6 +428,8 @@ pub fn train(
         ("velocity noise", cfg.velocity_noise),
         ("torque noise", cfg.torque_noise),
         ("angle noise", cfg.angle_noise_rad),
+        ("gripper angle noise", cfg.gripper_angle_noise_rad),
+        ("gripper torque noise", cfg.gripper_torque_noise_nm),
     ] {
         if !(v.is_finite() && v >= 0.0) {
             return Err(BrainError::Config(format!(
@@ -493,21 +545,9 @@ pub fn train(
             samples.push(ds.sample(false, order[cursor]));
             cursor += 1;
         }
-        let dof = ds.spec.dof();
+        let grippers = ds.spec.gripper_indices();
         for s in &mut samples {
-            for (first, sigma) in [(dof, cfg.velocity_noise), (2 * dof, cfg.torque_noise)] {
-                if sigma > 0.0 {
-                    let mut noise = vec![0.0; dof];
-                    perturb(&mut noise, sigma, &mut rng);
-                    s.add_observed_noise(first, &noise);
-                }
-            }
-            if cfg.angle_noise_rad > 0.0 {
-                for i in 0..dof {
-                    let e = cfg.angle_noise_rad * standard_normal(&mut rng) as f32;
-                    s.shift_state(&ds.norm, i, e);
-                }
-            }
+            add_training_noise(s, cfg, &ds.norm, ds.spec.dof(), &grippers, &mut rng);
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
         let stream = crate::act::rng::mix(cfg.seed, step);
@@ -612,9 +652,74 @@ pub fn instruction_sensitivity(
 
 #[cfg(test)]
 mod tests {
-    use super::{LrSchedule, perturb};
+    use super::{LrSchedule, TrainConfig, add_training_noise, perturb};
+    use crate::dataset::{Normalization, Sample};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    /// Gripper noise moves only the grippers' angle and torque readings: the angle with its
+    /// relative target re-measured, the torque in N·m through the state's scale; every arm
+    /// joint and every torque target stay as recorded.
+    #[test]
+    fn gripper_noise_touches_only_the_grippers() {
+        let dof = 3; // two arm joints and a gripper (index 2)
+        let d = 3 * dof;
+        let norm = Normalization {
+            state_mean: vec![0.0; d],
+            state_std: vec![0.5; d],
+            action_mean: vec![0.0; d],
+            action_std: vec![2.0; d],
+            // Angles and velocities relative, torques absolute (the default targets).
+            action_relative: (0..d).map(|i| i < 2 * dof).collect(),
+            language_mean: Vec::new(),
+        };
+        let sample = Sample {
+            state: vec![0.0; d],
+            motion: false,
+            state_raw: vec![0.0; d],
+            images: Vec::new(),
+            instruction: 0,
+            actions: vec![0.0; 2 * d],
+            action_pad: vec![0.0; 2],
+        };
+        let cfg = TrainConfig {
+            gripper_angle_noise_rad: 0.1,
+            gripper_torque_noise_nm: 0.08,
+            ..TrainConfig::default()
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let (mut angle_sq, mut torque_sq, n) = (0.0_f64, 0.0_f64, 4000);
+        for _ in 0..n {
+            let mut s = sample.clone();
+            add_training_noise(&mut s, &cfg, &norm, dof, &[2], &mut rng);
+            let changed: Vec<usize> = (0..d).filter(|&i| s.state[i] != 0.0).collect();
+            assert_eq!(
+                changed,
+                vec![2, 2 * dof + 2],
+                "only the gripper's angle and torque"
+            );
+            // The raw angle moved by e, the normalised one by e / std; the relative angle
+            // target of both chunk steps by −e / action std; no other target moved.
+            let e = s.state_raw[2];
+            assert!((s.state[2] - e / 0.5).abs() < 1e-6);
+            for a in s.actions.chunks(d) {
+                assert!((a[2] + e / 2.0).abs() < 1e-6);
+                assert!(a.iter().enumerate().all(|(i, &v)| i == 2 || v == 0.0));
+            }
+            angle_sq += f64::from(e * e);
+            // Torque noise in N·m = normalised noise × std.
+            let t = s.state[2 * dof + 2] * 0.5;
+            torque_sq += f64::from(t * t);
+        }
+        let (sa, st) = ((angle_sq / n as f64).sqrt(), (torque_sq / n as f64).sqrt());
+        assert!((sa - 0.1).abs() < 0.01, "angle σ {sa}");
+        assert!((st - 0.08).abs() < 0.008, "torque σ {st}");
+        // Without gripper noise nothing moves.
+        let mut s = sample.clone();
+        add_training_noise(&mut s, &TrainConfig::default(), &norm, dof, &[2], &mut rng);
+        assert_eq!(s.state, sample.state);
+        assert_eq!(s.actions, sample.actions);
+    }
 
     #[test]
     fn perturbation_noise_has_the_asked_spread_and_zero_means_none() {
