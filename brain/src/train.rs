@@ -523,6 +523,7 @@ pub fn train(
     let t0 = Instant::now();
     let mut step = start;
     let mut interrupted = false;
+    let grippers = ds.spec.gripper_indices();
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             interrupted = true;
@@ -545,7 +546,6 @@ pub fn train(
             samples.push(ds.sample(false, order[cursor]));
             cursor += 1;
         }
-        let grippers = ds.spec.gripper_indices();
         for s in &mut samples {
             add_training_noise(s, cfg, &ds.norm, ds.spec.dof(), &grippers, &mut rng);
         }

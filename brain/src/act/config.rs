@@ -153,9 +153,9 @@ impl ActConfig {
     /// `language_in_queries` is on: the language token is also added to every decoder query.
     /// With it only in the encoder, whether a 3000-step training reads the instruction at all
     /// was a matter of the seed: on the demo's 3 + 3 demonstrations (`hashed`, validation
-    /// pair's grasp onsets, seeds 0, 1, 2) the predicted grip was 0.054 / 0.054, 0.020 / 0.078
-    /// and 0.051 / 0.051 N·m soft / strong; with it 0.032 / 0.066, 0.022 / 0.068 and
-    /// 0.023 / 0.071.
+    /// pair's grasp onsets, seeds 0, 1, 2, 3) the predicted grip was 0.054 / 0.054,
+    /// 0.020 / 0.078, 0.051 / 0.051 and 0.044 / 0.044 N·m soft / strong; with it
+    /// 0.032 / 0.066, 0.022 / 0.068, 0.023 / 0.071 and 0.030 / 0.059.
     pub fn cpu() -> Self {
         Self {
             hidden: 128,

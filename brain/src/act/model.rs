@@ -327,12 +327,11 @@ impl Act {
             self.latent_proj.forward(z)?.unsqueeze(1)?,
             self.state_proj.forward(state)?.unsqueeze(1)?,
         ];
-        let mut language_token = None;
-        if let (Some(p), Some(l)) = (&self.language_proj, language) {
-            let t = p.forward(&rms_normalised(l)?)?.unsqueeze(1)?;
-            tokens.push(t.clone());
-            language_token = Some(t);
-        }
+        let language_token = match (&self.language_proj, language) {
+            (Some(p), Some(l)) => Some(p.forward(&rms_normalised(l)?)?.unsqueeze(1)?),
+            _ => None,
+        };
+        tokens.extend(language_token.clone());
         let mut positions = vec![self.pos_1d.clone()];
         if let Some(v) = &self.vision {
             // (B·C, D, h, w)
