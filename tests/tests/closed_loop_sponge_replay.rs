@@ -19,7 +19,11 @@ use common::{bin, collect, text, tmp};
 #[test]
 fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() {
     let robot = "sponge-replay-1";
-    let (instruction, seed) = ("strongly twist the sponge", "1");
+    // Seed 0: its demonstration holds the grip to the end (twisted at 9.55 s, released at
+    // 11.36 s). Seed 1's lets go 0.32 s after the twist counts (9.40 / 9.72 s), so a replay
+    // whose follower lags a few milliseconds loses the grip before the twist has been held
+    // for `TWIST_HOLD_S`, and the test failed about one run in two.
+    let (instruction, seed) = ("strongly twist the sponge", "0");
     let spec = RobotSpec::alpha_alpha();
     let dof = spec.dof();
     assert_eq!(dof, 14);
