@@ -12,6 +12,10 @@ use bilat_brain::text::EncoderKind;
 
 /// `bilat-brain evaluate`.
 #[derive(clap::Args, Debug)]
+#[expect(
+    clippy::struct_excessive_bools,
+    reason = "independent command-line switches, as clap parses them"
+)]
 pub struct EvaluateArgs {
     /// Task run by `bilat-edge run` (default: the task the training data was recorded for).
     #[arg(long, value_enum)]
@@ -52,6 +56,11 @@ pub struct EvaluateArgs {
     /// Run one instruction's trials at a time (default: all instructions at once, batched).
     #[arg(long)]
     sequential: bool,
+    /// Run the trials in sim time (`bilat-edge run --lockstep`): every observation waits for
+    /// its answer, so a busy machine does not change the outcome; for comparing settings and
+    /// checkpoints, not a real-time result.
+    #[arg(long)]
+    lockstep: bool,
     /// Run nothing: score the trials already in <out>/<encoder>/runs.
     #[arg(long)]
     rescore: bool,
@@ -99,6 +108,10 @@ pub struct DemoArgs {
     /// Run one instruction's trials at a time.
     #[arg(long)]
     sequential: bool,
+    /// Run the evaluation trials in sim time (`bilat-edge run --lockstep`; see `evaluate
+    /// --help`); the default runs them in real time.
+    #[arg(long)]
+    lockstep: bool,
     /// Redo every step (collect, train) even when the output folder has them.
     #[arg(long)]
     fresh: bool,
@@ -133,6 +146,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
     cfg.seed = a.seed;
     cfg.max_duration_s = a.max_duration_s;
     cfg.sequential = a.sequential;
+    cfg.lockstep = a.lockstep;
     cfg.rescore = a.rescore;
     let stop = stop_flag()?;
     let report = closed_loop::run(&cfg, &stop)?;
@@ -164,6 +178,7 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
         seed: a.seed,
         max_duration_s: a.max_duration_s,
         sequential: a.sequential,
+        lockstep: a.lockstep,
         fresh: a.fresh,
     };
     let stop = stop_flag()?;

@@ -63,6 +63,9 @@ pub struct EvalConfig {
     pub max_duration_s: f64,
     /// One `bilat-edge run` at a time instead of one per instruction at once.
     pub sequential: bool,
+    /// Trials in sim time (`bilat-edge run --lockstep`): each edge waits for the answer to
+    /// every observation, so outcomes do not depend on the machine's load. Default false.
+    pub lockstep: bool,
     /// Run nothing: score the trials already in `<out>/<label>/runs`.
     pub rescore: bool,
 }
@@ -80,6 +83,7 @@ impl EvalConfig {
             out,
             max_duration_s: 20.0,
             sequential: false,
+            lockstep: false,
             rescore: false,
         }
     }
@@ -455,6 +459,13 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
                 .unwrap_or_default()
         };
         let late_ticks = late_tick_share(&edge_trials);
+        if cfg.lockstep {
+            notes.push(
+                "trials ran in lockstep (sim time): each observation waited for its answer, \
+                 so these outcomes are not real-time ones"
+                    .to_owned(),
+            );
+        }
         if let Some(l) = late_ticks.filter(|l| *l > LATE_TICKS_WARN) {
             let n = format!(
                 "{:.0} % of the control ticks started late: this machine did not keep real time \
@@ -723,6 +734,9 @@ fn run_model(
             .args(["--wait-brain-s", &EDGE_WAIT_BRAIN_S.to_string()])
             .args(["--connect", &endpoint])
             .args(["--json", "--force"]);
+        if cfg.lockstep {
+            cmd.arg("--lockstep");
+        }
         Proc::spawn_logged(
             &format!("bilat-edge run ({label}, {instr:?})"),
             &mut cmd,

@@ -118,6 +118,8 @@ pub struct DemoConfig {
     pub max_duration_s: f64,
     /// One edge at a time in the evaluation.
     pub sequential: bool,
+    /// Evaluation trials in sim time (`bilat-edge run --lockstep`). Default false.
+    pub lockstep: bool,
     /// Redo everything instead of reusing complete steps.
     pub fresh: bool,
 }
@@ -136,6 +138,7 @@ impl Default for DemoConfig {
             seed: 1000,
             max_duration_s: 20.0,
             sequential: false,
+            lockstep: false,
             fresh: false,
         }
     }
@@ -471,6 +474,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     eval.seed = cfg.seed;
     eval.max_duration_s = cfg.max_duration_s;
     eval.sequential = cfg.sequential;
+    eval.lockstep = cfg.lockstep;
     let report = closed_loop::run(&eval, stop)?;
 
     // 4. One trial in Rerun.

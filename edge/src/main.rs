@@ -152,6 +152,13 @@ enum Command {
         /// than a chunk, or the arm holds between chunks.
         #[arg(long, default_value_t = 1)]
         query_every: u64,
+        /// Run in sim time instead of real time (simulation only): no pacing to the wall
+        /// clock, and at every observation the loop waits for the brain's answer, which
+        /// applies from the next tick. Outcomes then do not depend on how busy the machine is
+        /// (late ticks, queueing), so settings and checkpoints compare fairly; a real arm
+        /// cannot wait, so this is a policy-development mode, not a deployment one.
+        #[arg(long)]
+        lockstep: bool,
         /// How long to wait for a brain before each trial [s].
         #[arg(long, default_value_t = 60.0)]
         wait_brain_s: f64,
@@ -288,6 +295,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             blend,
             ensemble_m,
             query_every,
+            lockstep,
             wait_brain_s,
             max_duration_s,
             json,
@@ -302,6 +310,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             cfg.wait_brain_s = wait_brain_s;
             cfg.query_every = query_every;
+            cfg.lockstep = lockstep;
             cfg.validate()?;
             prepare_out(&cfg.cell.out)?;
             run_trials(&cfg, &net, json)
@@ -363,7 +372,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             None => "–".to_owned(),
         };
         let line = format!(
-            "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), late ticks {}",
+            "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), {}",
             o.path.display(),
             o.seed,
             stages_text(o.stage_names, &o.stages),
@@ -373,7 +382,11 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             o.hold_s,
             ms(o.round_trip_s),
             ms(o.wire_s),
-            o.late_ticks
+            if o.lockstep {
+                "lockstep (sim time)".to_owned()
+            } else {
+                format!("late ticks {}", o.late_ticks)
+            }
         );
         if bar.is_hidden() {
             println!("{line}");

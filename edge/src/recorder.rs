@@ -341,6 +341,19 @@ impl Tap {
         false
     }
 
+    /// [`Tap::send`] when `block` (a loop in sim time), else [`Tap::try_send`] (a real-time
+    /// loop); a message either could not deliver is counted as dropped.
+    pub fn put(&self, m: TapMsg, block: bool) -> bool {
+        if !block {
+            return self.try_send(m);
+        }
+        let ok = self.send(m).is_ok();
+        if !ok {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        ok
+    }
+
     /// Messages refused by [`Tap::try_send`] so far.
     pub fn dropped(&self) -> u64 {
         self.shared.dropped.load(Ordering::Relaxed)

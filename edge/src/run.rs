@@ -4,6 +4,11 @@
 //! like a demonstration (leader = the reference the follower tracked) plus the chunks received
 //! and the controller state.
 //!
+//! With [`RunConfig::lockstep`] the cell runs in sim time instead: as fast as it can, and at
+//! every observation it waits for the chunk answering it before stepping on, so a trial's
+//! outcome no longer depends on how busy the machine is (a policy-development tool for
+//! simulated cells; a real arm cannot wait, and the default loop never does).
+//!
 //! One trial loop serves every cell: it runs over [`bilat_sim::cell::Cell`] and
 //! [`bilat_sim::cell::StageTracker`], sized from the robot spec (5 joints for the cup cell, 14
 //! for the bimanual ALPHA-α sponge cell), exactly as collection does.
@@ -29,7 +34,7 @@ use crate::autonomous::{Blend, Blender, Chunk, check_chunk};
 use crate::collect::{CollectConfig, Task, begin_episode, finish_meta};
 use crate::controller::{BilateralController, Reference};
 use crate::recorder::{
-    JointSample, Recorder, RecorderConfig, RecordingSummary, TapMsg, wall_clock_ns,
+    JointSample, Recorder, RecorderConfig, RecordingSummary, Tap, TapMsg, wall_clock_ns,
 };
 
 /// Settings of an autonomous run.
@@ -49,7 +54,16 @@ pub struct RunConfig {
     /// Ask the brain for a chunk every this many camera frames (an observation is published
     /// on those frames only). Default 1: every frame, as temporal ensembling expects.
     pub query_every: u64,
+    /// Sim-time trials: no pacing to the wall clock; at every observation the loop waits (up
+    /// to [`LOCKSTEP_WAIT_S`]) for the chunk answering it, which then applies from that very
+    /// tick (zero latency in sim time). Recording messages are queued blocking, never dropped.
+    /// Default false (real time).
+    pub lockstep: bool,
 }
+
+/// Longest wait of a lockstep trial for the chunk answering one observation [s]; after it the
+/// trial goes on without (and holds once no chunk covers the present).
+pub const LOCKSTEP_WAIT_S: f64 = 10.0;
 
 impl RunConfig {
     /// Defaults around a cell configuration.
@@ -61,6 +75,7 @@ impl RunConfig {
             chunk_capacity: 32,
             settle_s: 0.5,
             query_every: 1,
+            lockstep: false,
         }
     }
 
@@ -114,8 +129,10 @@ pub struct TrialOutcome {
     pub round_trip_s: Option<(f64, f64)>,
     /// The wire share of it (round trip − brain queue − model): p50, p99 [s].
     pub wire_s: Option<(f64, f64)>,
-    /// Ticks that started more than one period late.
+    /// Ticks that started more than one period late (0 in lockstep).
     pub late_ticks: u64,
+    /// Whether the trial ran in lockstep (sim time).
+    pub lockstep: bool,
     /// The MCAP file.
     pub path: std::path::PathBuf,
     /// Messages the recorder could not take (queue full) — should be 0.
@@ -391,6 +408,7 @@ impl Trial<'_> {
             round_trip_s: percentiles(&mut lp.round_trips),
             wire_s: percentiles(&mut lp.wire),
             late_ticks,
+            lockstep: cfg.lockstep,
             path,
             dropped: recording.dropped,
         })
@@ -455,6 +473,61 @@ impl Loop {
         }
     }
 
+    /// Checks a received chunk against the present and, when it may apply, records it and
+    /// hands it to the blender. Returns whether it was accepted.
+    fn take(&mut self, mut chunk: Chunk, t: f64, stamp_ns: u64, tap: &Tap, block: bool) -> bool {
+        if chunk.t0_s > t + 0.05 {
+            self.stats.reject(format!(
+                "answers an observation at {:.3} s, later than now ({t:.3} s)",
+                chunk.t0_s
+            ));
+            return false;
+        }
+        self.stats.accepted.fetch_add(1, Ordering::Relaxed);
+        let rtt = chunk.round_trip_s();
+        self.last_rtt = rtt;
+        self.round_trips.push(rtt);
+        self.wire.push(rtt - chunk.queue_s - chunk.model_s);
+        tap.put(
+            TapMsg::Chunk {
+                stamp_ns,
+                bytes: std::mem::take(&mut chunk.bytes),
+            },
+            block,
+        );
+        self.blender.push(chunk);
+        true
+    }
+
+    /// Lockstep: waits until the chunk answering the observation of sim time `t` has been
+    /// taken, a chunk has been rejected (the answer, unusable: the watchdog holds once no chunk
+    /// covers the present), the brain is gone, or [`LOCKSTEP_WAIT_S`] has passed (then warns,
+    /// and the trial goes on).
+    fn await_answer(&mut self, t: f64, stamp_ns: u64, io: &LoopIo<'_>) {
+        let give_up = Instant::now() + Duration::from_secs_f64(LOCKSTEP_WAIT_S);
+        let rejected = self.stats.rejected.load(Ordering::Relaxed);
+        loop {
+            if io.brains.count() == 0 || self.stats.rejected.load(Ordering::Relaxed) > rejected {
+                return;
+            }
+            let now = Instant::now();
+            if now >= give_up {
+                tracing::warn!(
+                    "{}: lockstep: no chunk answered the observation at {t:.3} s within {LOCKSTEP_WAIT_S} s; going on",
+                    self.robot
+                );
+                return;
+            }
+            let slice = (give_up - now).min(Duration::from_millis(50));
+            if let Ok(chunk) = io.rx.recv_timeout(slice) {
+                let answers = (chunk.t0_s - t).abs() < 0.5 * STEP_S;
+                if self.take(chunk, t, stamp_ns, io.tap, true) && answers {
+                    return;
+                }
+            }
+        }
+    }
+
     /// The trial loop on any cell. Returns the stage tracker, the trial's sim duration [s] and
     /// the number of late ticks.
     fn run<C, S>(
@@ -484,41 +557,30 @@ impl Loop {
         let mut late = 0u64;
         let mut success_since: Option<f64> = None;
         let mut brain_was_alive = io.brains.count() > 0;
+        let lockstep = cfg.lockstep;
+        // Ticks between observations (the recorder publishes every `query_every`-th frame).
+        let ticks_per_observation = ticks_per_frame * cfg.query_every.max(1);
         cell.read_joints(Role::Follower, &mut qf, &mut vf);
         self.hold = Reference::hold(&qf);
-        tap.try_send(self.status(0.0));
+        tap.put(self.status(0.0), lockstep);
         let start = Instant::now();
         for tick in 0..max_ticks {
             let t = tick as f64 * STEP_S;
-            let deadline = start + Duration::from_micros(tick * 1000);
-            let now = Instant::now();
-            if deadline > now {
-                std::thread::sleep(deadline - now);
-            } else if now - deadline > Duration::from_millis(1) {
-                late += 1;
+            if !lockstep {
+                let deadline = start + Duration::from_micros(tick * 1000);
+                let now = Instant::now();
+                if deadline > now {
+                    std::thread::sleep(deadline - now);
+                } else if now - deadline > Duration::from_millis(1) {
+                    late += 1;
+                }
             }
             let stamp_ns = tick * 1_000_000;
             cell.read_joints(Role::Leader, &mut ql, &mut vl);
             cell.read_joints(Role::Follower, &mut qf, &mut vf);
 
-            while let Ok(mut chunk) = io.rx.try_recv() {
-                if chunk.t0_s > t + 0.05 {
-                    self.stats.reject(format!(
-                        "answers an observation at {:.3} s, later than now ({t:.3} s)",
-                        chunk.t0_s
-                    ));
-                    continue;
-                }
-                self.stats.accepted.fetch_add(1, Ordering::Relaxed);
-                let rtt = chunk.round_trip_s();
-                self.last_rtt = rtt;
-                self.round_trips.push(rtt);
-                self.wire.push(rtt - chunk.queue_s - chunk.model_s);
-                tap.try_send(TapMsg::Chunk {
-                    stamp_ns,
-                    bytes: std::mem::take(&mut chunk.bytes),
-                });
-                self.blender.push(chunk);
+            while let Ok(chunk) = io.rx.try_recv() {
+                self.take(chunk, t, stamp_ns, tap, lockstep);
             }
             self.blender.prune(t);
 
@@ -551,7 +613,7 @@ impl Loop {
                     tracing::info!("{}: autonomous at {t:.3} s", self.robot);
                 }
                 self.mode = new_mode;
-                tap.try_send(self.status(t));
+                tap.put(self.status(t), lockstep);
             }
             if self.mode == Mode::Hold {
                 reference = self.hold;
@@ -571,32 +633,45 @@ impl Loop {
             cell.set_joint_torques(Role::Leader, &leader_tau);
 
             let f = *controller.follower.state();
-            tap.try_send(TapMsg::Joints {
-                stamp_ns,
-                leader: JointSample::from_slices(
-                    &reference.angle[..n],
-                    &reference.velocity[..n],
-                    &reference.torque[..n],
-                ),
-                follower: JointSample::from_slices(&f.angle[..n], &f.velocity[..n], &f.torque[..n]),
-            });
+            tap.put(
+                TapMsg::Joints {
+                    stamp_ns,
+                    leader: JointSample::from_slices(
+                        &reference.angle[..n],
+                        &reference.velocity[..n],
+                        &reference.torque[..n],
+                    ),
+                    follower: JointSample::from_slices(
+                        &f.angle[..n],
+                        &f.velocity[..n],
+                        &f.torque[..n],
+                    ),
+                },
+                lockstep,
+            );
             if tick % ticks_per_frame == 0 {
                 for (k, cam) in io.cameras.iter().enumerate() {
                     let mut rgb = vec![0u8; 3 * c.camera_width * c.camera_height];
                     renderer.render(cell, cam, &mut rgb);
-                    tap.try_send(TapMsg::Image {
-                        stamp_ns,
-                        camera: k,
-                        width: c.camera_width as u32,
-                        height: c.camera_height as u32,
-                        rgb,
-                    });
+                    tap.put(
+                        TapMsg::Image {
+                            stamp_ns,
+                            camera: k,
+                            width: c.camera_width as u32,
+                            height: c.camera_height as u32,
+                            rgb,
+                        },
+                        lockstep,
+                    );
                 }
+            }
+            if lockstep && tick % ticks_per_observation == 0 {
+                self.await_answer(t, stamp_ns, io);
             }
             cell.step_world();
             stages.update(cell);
             if tick % 100 == 0 {
-                tap.try_send(self.status(t));
+                tap.put(self.status(t), lockstep);
                 (io.progress)(
                     io.index,
                     t,
@@ -614,7 +689,7 @@ impl Loop {
             }
         }
         let end = cell.time_s();
-        tap.try_send(self.status(end));
+        tap.put(self.status(end), lockstep);
         (stages, end, late)
     }
 }
