@@ -61,6 +61,10 @@ pub struct EvaluateArgs {
     /// checkpoints, not a real-time result.
     #[arg(long)]
     lockstep: bool,
+    /// With --lockstep: every chunk applies this long (sim time) after its observation, a
+    /// fixed stand-in for a real round trip [ms].
+    #[arg(long, default_value_t = 0.0, requires = "lockstep")]
+    lockstep_latency_ms: f64,
     /// Run nothing: score the trials already in <out>/<encoder>/runs.
     #[arg(long)]
     rescore: bool,
@@ -147,6 +151,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
     cfg.max_duration_s = a.max_duration_s;
     cfg.sequential = a.sequential;
     cfg.lockstep = a.lockstep;
+    cfg.lockstep_latency_ms = a.lockstep_latency_ms;
     cfg.rescore = a.rescore;
     let stop = stop_flag()?;
     let report = closed_loop::run(&cfg, &stop)?;

@@ -66,6 +66,9 @@ pub struct EvalConfig {
     /// Trials in sim time (`bilat-edge run --lockstep`): each edge waits for the answer to
     /// every observation, so outcomes do not depend on the machine's load. Default false.
     pub lockstep: bool,
+    /// With `lockstep`: `bilat-edge run --lockstep-latency-ms` (a fixed sim-time latency of
+    /// every chunk) [ms]. Default 0.
+    pub lockstep_latency_ms: f64,
     /// Run nothing: score the trials already in `<out>/<label>/runs`.
     pub rescore: bool,
 }
@@ -84,6 +87,7 @@ impl EvalConfig {
             max_duration_s: 20.0,
             sequential: false,
             lockstep: false,
+            lockstep_latency_ms: 0.0,
             rescore: false,
         }
     }
@@ -101,6 +105,9 @@ impl EvalConfig {
         }
         if !(self.max_duration_s.is_finite() && self.max_duration_s > 0.0) {
             return bad("--max-duration-s must be > 0");
+        }
+        if !(self.lockstep_latency_ms.is_finite() && self.lockstep_latency_ms >= 0.0) {
+            return bad("--lockstep-latency-ms must be ≥ 0");
         }
         if self.instructions.iter().any(|i| i.trim().is_empty()) {
             return bad("an instruction is empty");
@@ -460,11 +467,11 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
         };
         let late_ticks = late_tick_share(&edge_trials);
         if cfg.lockstep {
-            notes.push(
+            notes.push(format!(
                 "trials ran in lockstep (sim time): each observation waited for its answer, \
-                 so these outcomes are not real-time ones"
-                    .to_owned(),
-            );
+                 applied {} ms after it; these outcomes are not real-time ones",
+                cfg.lockstep_latency_ms
+            ));
         }
         if let Some(l) = late_ticks.filter(|l| *l > LATE_TICKS_WARN) {
             let n = format!(
@@ -735,7 +742,10 @@ fn run_model(
             .args(["--connect", &endpoint])
             .args(["--json", "--force"]);
         if cfg.lockstep {
-            cmd.arg("--lockstep");
+            cmd.arg("--lockstep").args([
+                "--lockstep-latency-ms",
+                &cfg.lockstep_latency_ms.to_string(),
+            ]);
         }
         Proc::spawn_logged(
             &format!("bilat-edge run ({label}, {instr:?})"),

@@ -159,6 +159,10 @@ enum Command {
         /// cannot wait, so this is a policy-development mode, not a deployment one.
         #[arg(long)]
         lockstep: bool,
+        /// With --lockstep: each chunk applies this long (sim time) after the observation it
+        /// answers, a fixed stand-in for a real round trip (0 = from the next tick) [ms].
+        #[arg(long, default_value_t = 0.0)]
+        lockstep_latency_ms: f64,
         /// How long to wait for a brain before each trial [s].
         #[arg(long, default_value_t = 60.0)]
         wait_brain_s: f64,
@@ -296,6 +300,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             ensemble_m,
             query_every,
             lockstep,
+            lockstep_latency_ms,
             wait_brain_s,
             max_duration_s,
             json,
@@ -311,6 +316,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.wait_brain_s = wait_brain_s;
             cfg.query_every = query_every;
             cfg.lockstep = lockstep;
+            cfg.lockstep_latency_s = lockstep_latency_ms / 1000.0;
             cfg.validate()?;
             prepare_out(&cfg.cell.out)?;
             run_trials(&cfg, &net, json)

@@ -59,6 +59,10 @@ pub struct RunConfig {
     /// tick (zero latency in sim time). Recording messages are queued blocking, never dropped.
     /// Default false (real time).
     pub lockstep: bool,
+    /// Lockstep only: each chunk applies this long (sim time) after the observation it
+    /// answers instead of from the next tick, a fixed stand-in for a real-time round trip
+    /// [s]. Default 0.
+    pub lockstep_latency_s: f64,
 }
 
 /// Longest wait of a lockstep trial for the chunk answering one observation [s]; after it the
@@ -76,6 +80,7 @@ impl RunConfig {
             settle_s: 0.5,
             query_every: 1,
             lockstep: false,
+            lockstep_latency_s: 0.0,
         }
     }
 
@@ -94,6 +99,17 @@ impl RunConfig {
         }
         if self.chunk_capacity == 0 {
             return Err(EdgeError::Config("chunk capacity must be ≥ 1".into()));
+        }
+        if !(self.lockstep_latency_s.is_finite() && self.lockstep_latency_s >= 0.0) {
+            return Err(EdgeError::Config(
+                "--lockstep-latency-ms must be ≥ 0".into(),
+            ));
+        }
+        if self.lockstep_latency_s > 0.0 && !self.lockstep {
+            return Err(EdgeError::Config(
+                "--lockstep-latency-ms needs --lockstep (in real time the latency is the real one)"
+                    .into(),
+            ));
         }
         if self.query_every == 0 {
             return Err(EdgeError::Config(
@@ -364,6 +380,8 @@ impl Trial<'_> {
 
         let mut lp = Loop {
             blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
+            delayed: std::collections::VecDeque::new(),
+            latency_s: cfg.lockstep_latency_s,
             mode: Mode::Hold,
             reason: "no chunk yet".to_owned(),
             hold: Reference::zeros(spec.dof()),
@@ -430,6 +448,10 @@ struct LoopIo<'a> {
 /// The state of the 1 kHz loop.
 struct Loop {
     blender: Blender,
+    /// Lockstep with a latency: chunks taken, not yet due (in observation order).
+    delayed: std::collections::VecDeque<Chunk>,
+    /// [`RunConfig::lockstep_latency_s`].
+    latency_s: f64,
     mode: Mode,
     reason: String,
     hold: Reference,
@@ -495,7 +517,11 @@ impl Loop {
             },
             block,
         );
-        self.blender.push(chunk);
+        if self.latency_s > 0.0 {
+            self.delayed.push_back(chunk);
+        } else {
+            self.blender.push(chunk);
+        }
         true
     }
 
@@ -581,6 +607,15 @@ impl Loop {
 
             while let Ok(chunk) = io.rx.try_recv() {
                 self.take(chunk, t, stamp_ns, tap, lockstep);
+            }
+            while self
+                .delayed
+                .front()
+                .is_some_and(|c| c.t0_s + self.latency_s <= t + 1e-9)
+            {
+                if let Some(c) = self.delayed.pop_front() {
+                    self.blender.push(c);
+                }
             }
             self.blender.prune(t);
 
@@ -691,5 +726,39 @@ impl Loop {
         let end = cell.time_s();
         tap.put(self.status(end), lockstep);
         (stages, end, late)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> RunConfig {
+        let robot = RobotId::new("cell-1").expect("robot id");
+        RunConfig::new(CollectConfig::new(
+            Task::CupStacking,
+            "softly grasp the cup",
+            std::path::PathBuf::from("runs"),
+            robot,
+        ))
+    }
+
+    #[test]
+    fn a_lockstep_latency_needs_lockstep_and_must_be_non_negative() {
+        let mut cfg = config();
+        cfg.validate().expect("defaults are valid");
+        cfg.lockstep_latency_s = 0.012;
+        let e = cfg
+            .validate()
+            .expect_err("latency without lockstep")
+            .to_string();
+        assert!(e.contains("--lockstep-latency-ms needs --lockstep"), "{e}");
+        cfg.lockstep = true;
+        cfg.validate().expect("lockstep with a latency");
+        for bad in [-0.001, f64::NAN, f64::INFINITY] {
+            cfg.lockstep_latency_s = bad;
+            let e = cfg.validate().expect_err("bad latency").to_string();
+            assert!(e.contains("must be ≥ 0"), "{bad}: {e}");
+        }
     }
 }

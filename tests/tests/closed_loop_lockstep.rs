@@ -3,30 +3,45 @@
 //! recorded demonstration's leader), every observation is answered and executed, no tick is
 //! counted late, the cup is stacked, and two trials on the same seed record the same follower
 //! trajectory to the last bit — a real-time trial depends on when each chunk happened to
-//! arrive, a lockstep one only on the seed and the policy.
+//! arrive, a lockstep one only on the seed and the policy. With `--lockstep-latency-ms` the
+//! chunks apply that long after their observation: the follower starts later by as much.
 #![allow(missing_docs)]
 
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use bilat_schemas::msg::JointState;
+use bilat_schemas::msg::{EdgeStatus, JointState};
 
 mod common;
 use common::replay::{ReplayBrain, only_mcap, topic};
 use common::{bin, collect, text, tmp};
 
-/// One lockstep trial served by `brain`: its `--json` outcome, the observations answered, and
-/// the follower stream it recorded.
+/// What one lockstep trial gave.
+struct Trial {
+    /// Its `--json` outcome.
+    outcome: serde_json::Value,
+    /// Observations the stand-in brain answered.
+    answered: u32,
+    /// The follower stream it recorded.
+    follower: Vec<JointState>,
+    /// Sim time of the first tick in autonomous mode (from `/status`) [s].
+    autonomous_from_s: f64,
+}
+
+/// One lockstep trial served by `brain`, each chunk applying `latency_ms` after its
+/// observation.
 fn lockstep_trial(
     brain: &ReplayBrain,
     leader: &[JointState],
     (robot, instruction, seed): (&str, &str, &str),
+    latency_ms: &str,
     out: &Path,
-) -> (serde_json::Value, u32, Vec<JointState>) {
+) -> Trial {
     let duration = (leader.len() as f64 / 1000.0 + 1.0).to_string();
     let child = Command::new(bin("bilat-edge"))
         .args(["run", "--lockstep", "--json"])
+        .args(["--lockstep-latency-ms", latency_ms])
         .args(["--instruction", instruction, "--robot-id", robot])
         .args(["--seed", seed, "--trials", "1"])
         .args(["--max-duration-s", &duration, "--wait-brain-s", "20"])
@@ -49,8 +64,18 @@ fn lockstep_trial(
         .lines()
         .find_map(|l| serde_json::from_str(l).ok())
         .unwrap_or_else(|| panic!("no JSON trial line:\n{log}"));
-    let follower = topic(&only_mcap(out), "/follower/joint_state");
-    (trial, answered, follower)
+    let run = only_mcap(out);
+    let status: Vec<EdgeStatus> = topic(&run, "/status");
+    let autonomous_from_s = status.iter().find(|s| s.mode == "autonomous").map_or_else(
+        || panic!("never autonomous:\n{log}"),
+        |s| s.header.stamp.as_secs_f64(),
+    );
+    Trial {
+        outcome: trial,
+        answered,
+        follower: topic(&run, "/follower/joint_state"),
+        autonomous_from_s,
+    }
 }
 
 #[test]
@@ -69,12 +94,25 @@ fn lockstep_trials_answer_every_observation_and_replay_exactly() {
     assert!(leader.len() > 5000);
 
     let brain = ReplayBrain::start(26_000, robot);
-    let runs: Vec<_> = ["lockstep-run-a", "lockstep-run-b"]
-        .iter()
-        .map(|name| lockstep_trial(&brain, &leader, (robot, instruction, seed), &tmp(name)))
-        .collect();
+    let runs: Vec<Trial> = [
+        ("lockstep-run-a", "0"),
+        ("lockstep-run-b", "0"),
+        ("lockstep-run-latency", "20"),
+    ]
+    .iter()
+    .map(|(name, latency_ms)| {
+        let id = (robot, instruction, seed);
+        lockstep_trial(&brain, &leader, id, latency_ms, &tmp(name))
+    })
+    .collect();
 
-    for (trial, answered, follower) in &runs {
+    for Trial {
+        outcome: trial,
+        answered,
+        follower,
+        ..
+    } in &runs
+    {
         println!("trial: {trial}");
         assert_eq!(trial["lockstep"], serde_json::json!(true));
         assert_eq!(trial["late_ticks"], serde_json::json!(0));
@@ -96,7 +134,12 @@ fn lockstep_trials_answer_every_observation_and_replay_exactly() {
         assert!(rejected < u64::from(*answered) / 20, "{trial}");
         assert!(!follower.is_empty());
     }
-    let (a, b) = (&runs[0].2, &runs[1].2);
+    // The first chunk answers the observation at 0 s: it applies from the next tick, or
+    // after the latency.
+    let starts: Vec<f64> = runs.iter().map(|r| r.autonomous_from_s).collect();
+    assert!((starts[0] - 0.001).abs() < 1e-6, "{starts:?}");
+    assert!((starts[2] - 0.020).abs() < 1e-6, "{starts:?}");
+    let (a, b) = (&runs[0].follower, &runs[1].follower);
     assert_eq!(a.len(), b.len(), "the two trials ran different lengths");
     for (x, y) in a.iter().zip(b) {
         assert_eq!(x.header.stamp, y.header.stamp);
