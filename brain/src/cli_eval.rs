@@ -65,6 +65,10 @@ pub struct EvaluateArgs {
     /// fixed stand-in for a real round trip [ms].
     #[arg(long, default_value_t = 0.0, requires = "lockstep")]
     lockstep_latency_ms: f64,
+    /// Extra argument for every `bilat-edge run` (repeatable), e.g.
+    /// --edge-arg=--ensemble-m --edge-arg=-0.1, or --edge-arg=--blend --edge-arg=newest.
+    #[arg(long, allow_hyphen_values = true)]
+    edge_arg: Vec<String>,
     /// Run nothing: score the trials already in <out>/<encoder>/runs.
     #[arg(long)]
     rescore: bool,
@@ -152,6 +156,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
     cfg.sequential = a.sequential;
     cfg.lockstep = a.lockstep;
     cfg.lockstep_latency_ms = a.lockstep_latency_ms;
+    cfg.edge_args = a.edge_arg;
     cfg.rescore = a.rescore;
     let stop = stop_flag()?;
     let report = closed_loop::run(&cfg, &stop)?;

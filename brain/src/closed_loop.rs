@@ -69,6 +69,8 @@ pub struct EvalConfig {
     /// With `lockstep`: `bilat-edge run --lockstep-latency-ms` (a fixed sim-time latency of
     /// every chunk) [ms]. Default 0.
     pub lockstep_latency_ms: f64,
+    /// Extra arguments for every `bilat-edge run` (e.g. `--ensemble-m -0.1`).
+    pub edge_args: Vec<String>,
     /// Run nothing: score the trials already in `<out>/<label>/runs`.
     pub rescore: bool,
 }
@@ -88,6 +90,7 @@ impl EvalConfig {
             sequential: false,
             lockstep: false,
             lockstep_latency_ms: 0.0,
+            edge_args: Vec::new(),
             rescore: false,
         }
     }
@@ -473,6 +476,9 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
                 cfg.lockstep_latency_ms
             ));
         }
+        if !cfg.edge_args.is_empty() {
+            notes.push(format!("bilat-edge run with {}", cfg.edge_args.join(" ")));
+        }
         if let Some(l) = late_ticks.filter(|l| *l > LATE_TICKS_WARN) {
             let n = format!(
                 "{:.0} % of the control ticks started late: this machine did not keep real time \
@@ -747,6 +753,7 @@ fn run_model(
                 &cfg.lockstep_latency_ms.to_string(),
             ]);
         }
+        cmd.args(&cfg.edge_args);
         Proc::spawn_logged(
             &format!("bilat-edge run ({label}, {instr:?})"),
             &mut cmd,
