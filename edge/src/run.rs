@@ -528,12 +528,16 @@ impl Loop {
     /// Lockstep: waits until the chunk answering the observation of sim time `t` has been
     /// taken, a chunk has been rejected (the answer, unusable: the watchdog holds once no chunk
     /// covers the present), the brain is gone, or [`LOCKSTEP_WAIT_S`] has passed (then warns,
-    /// and the trial goes on).
+    /// and the trial goes on). A recorder that has stopped publishes no observation to wait
+    /// for: the trial goes on, and ends with the recorder's error.
     fn await_answer(&mut self, t: f64, stamp_ns: u64, io: &LoopIo<'_>) {
         let give_up = Instant::now() + Duration::from_secs_f64(LOCKSTEP_WAIT_S);
         let rejected = self.stats.rejected.load(Ordering::Relaxed);
         loop {
-            if io.brains.count() == 0 || self.stats.rejected.load(Ordering::Relaxed) > rejected {
+            if io.brains.count() == 0
+                || !io.tap.is_running()
+                || self.stats.rejected.load(Ordering::Relaxed) > rejected
+            {
                 return;
             }
             let now = Instant::now();
