@@ -55,8 +55,9 @@ pub struct RunConfig {
     /// on those frames only). Default 1: every frame, as temporal ensembling expects.
     pub query_every: u64,
     /// Sim-time trials: no pacing to the wall clock; at every observation the loop waits (up
-    /// to [`LOCKSTEP_WAIT_S`]) for the chunk answering it, which then applies from that very
-    /// tick (zero latency in sim time). Recording messages are queued blocking, never dropped.
+    /// to [`LOCKSTEP_WAIT_S`]) for the chunk answering it, which then applies from the next
+    /// tick (1 ms of latency in sim time, or [`RunConfig::lockstep_latency_s`]). Recording
+    /// messages are queued blocking, never dropped.
     /// Default false (real time).
     pub lockstep: bool,
     /// Lockstep only: each chunk applies this long (sim time) after the observation it
@@ -626,6 +627,7 @@ impl Loop {
             let alive = io.brains.count() > 0;
             if brain_was_alive && !alive {
                 self.blender.clear();
+                self.delayed.clear();
             }
             brain_was_alive = alive;
             let valid = alive && self.blender.reference(t, &mut reference);
