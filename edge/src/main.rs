@@ -123,9 +123,9 @@ enum Command {
         net: NetArgs,
     },
     /// Run autonomous trials: the follower executes the action chunks a `bilat-brain serve`
-    /// sends (over Zenoh) under the 4ch law, in real time; holds safely when no valid chunk
-    /// covers the present; one MCAP per trial (named run-*.mcap) with the chunks and the
-    /// controller state. The instruction is forwarded to the brain, never interpreted here.
+    /// sends (over Zenoh) under the 4ch law, in real time (or in sim time with --lockstep);
+    /// holds safely when no valid chunk covers the present; one MCAP per trial (named
+    /// run-*.mcap) with the chunks and the controller state. The instruction is forwarded to the brain, never interpreted here.
     Run {
         #[command(flatten)]
         cell: CellArgs,
