@@ -154,8 +154,7 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
     cfg.seed = a.seed;
     cfg.max_duration_s = a.max_duration_s;
     cfg.sequential = a.sequential;
-    cfg.lockstep = a.lockstep;
-    cfg.lockstep_latency_ms = a.lockstep_latency_ms;
+    cfg.lockstep = a.lockstep.then_some(a.lockstep_latency_ms);
     cfg.edge_args = a.edge_arg;
     cfg.rescore = a.rescore;
     let stop = stop_flag()?;

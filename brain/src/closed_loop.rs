@@ -64,11 +64,10 @@ pub struct EvalConfig {
     /// One `bilat-edge run` at a time instead of one per instruction at once.
     pub sequential: bool,
     /// Trials in sim time (`bilat-edge run --lockstep`): each edge waits for the answer to
-    /// every observation, so outcomes do not depend on the machine's load. Default false.
-    pub lockstep: bool,
-    /// With `lockstep`: `bilat-edge run --lockstep-latency-ms` (a fixed sim-time latency of
-    /// every chunk) [ms]. Default 0.
-    pub lockstep_latency_ms: f64,
+    /// every observation, so outcomes do not depend on the machine's load; the value is the
+    /// sim-time latency of every chunk (`--lockstep-latency-ms`, 0 = from the next tick) [ms].
+    /// Default `None` (real time).
+    pub lockstep: Option<f64>,
     /// Extra arguments for every `bilat-edge run` (e.g. `--ensemble-m -0.1`).
     pub edge_args: Vec<String>,
     /// Run nothing: score the trials already in `<out>/<label>/runs`.
@@ -88,8 +87,7 @@ impl EvalConfig {
             out,
             max_duration_s: 20.0,
             sequential: false,
-            lockstep: false,
-            lockstep_latency_ms: 0.0,
+            lockstep: None,
             edge_args: Vec::new(),
             rescore: false,
         }
@@ -109,7 +107,9 @@ impl EvalConfig {
         if !(self.max_duration_s.is_finite() && self.max_duration_s > 0.0) {
             return bad("--max-duration-s must be > 0");
         }
-        if !(self.lockstep_latency_ms.is_finite() && self.lockstep_latency_ms >= 0.0) {
+        if let Some(ms) = self.lockstep
+            && !(ms.is_finite() && ms >= 0.0)
+        {
             return bad("--lockstep-latency-ms must be ≥ 0");
         }
         if self.instructions.iter().any(|i| i.trim().is_empty()) {
@@ -469,11 +469,10 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
                 .unwrap_or_default()
         };
         let late_ticks = late_tick_share(&edge_trials);
-        if cfg.lockstep {
+        if let Some(ms) = cfg.lockstep {
             notes.push(format!(
                 "trials ran in lockstep (sim time): each observation waited for its answer, \
-                 applied {} ms after it; these outcomes are not real-time ones",
-                cfg.lockstep_latency_ms
+                 applied {ms} ms after it; these outcomes are not real-time ones"
             ));
         }
         if !cfg.edge_args.is_empty() {
@@ -747,11 +746,9 @@ fn run_model(
             .args(["--wait-brain-s", &EDGE_WAIT_BRAIN_S.to_string()])
             .args(["--connect", &endpoint])
             .args(["--json", "--force"]);
-        if cfg.lockstep {
-            cmd.arg("--lockstep").args([
-                "--lockstep-latency-ms",
-                &cfg.lockstep_latency_ms.to_string(),
-            ]);
+        if let Some(ms) = cfg.lockstep {
+            cmd.arg("--lockstep")
+                .args(["--lockstep-latency-ms", &ms.to_string()]);
         }
         cmd.args(&cfg.edge_args);
         Proc::spawn_logged(

@@ -474,7 +474,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     eval.seed = cfg.seed;
     eval.max_duration_s = cfg.max_duration_s;
     eval.sequential = cfg.sequential;
-    eval.lockstep = cfg.lockstep;
+    eval.lockstep = cfg.lockstep.then_some(0.0);
     let report = closed_loop::run(&eval, stop)?;
 
     // 4. One trial in Rerun.

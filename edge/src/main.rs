@@ -8,7 +8,7 @@ use bilat_edge::autonomous::Blend;
 use bilat_edge::collect::{CollectConfig, Task, prepare_out, run_episode};
 use bilat_edge::controller::BilateralConfig;
 use bilat_edge::inspect::inspect;
-use bilat_edge::run::{BrainWatch, RunConfig, run_trial};
+use bilat_edge::run::{BrainWatch, Lockstep, RunConfig, run_trial};
 use bilat_schemas::keys::{RobotId, edge_liveliness};
 use bilat_schemas::net::{NetArgs, open_session};
 use clap::{Parser, Subcommand};
@@ -125,7 +125,8 @@ enum Command {
     /// Run autonomous trials: the follower executes the action chunks a `bilat-brain serve`
     /// sends (over Zenoh) under the 4ch law, in real time (or in sim time with --lockstep);
     /// holds safely when no valid chunk covers the present; one MCAP per trial (named
-    /// run-*.mcap) with the chunks and the controller state. The instruction is forwarded to the brain, never interpreted here.
+    /// run-*.mcap) with the chunks and the controller state. The instruction is forwarded to
+    /// the brain, never interpreted here.
     Run {
         #[command(flatten)]
         cell: CellArgs,
@@ -161,7 +162,7 @@ enum Command {
         lockstep: bool,
         /// With --lockstep: each chunk applies this long (sim time) after the observation it
         /// answers, a fixed stand-in for a real round trip (0 = from the next tick) [ms].
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, requires = "lockstep")]
         lockstep_latency_ms: f64,
         /// How long to wait for a brain before each trial [s].
         #[arg(long, default_value_t = 60.0)]
@@ -315,8 +316,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             cfg.wait_brain_s = wait_brain_s;
             cfg.query_every = query_every;
-            cfg.lockstep = lockstep;
-            cfg.lockstep_latency_s = lockstep_latency_ms / 1000.0;
+            cfg.lockstep = lockstep.then_some(Lockstep {
+                latency_s: lockstep_latency_ms / 1000.0,
+            });
             cfg.validate()?;
             prepare_out(&cfg.cell.out)?;
             run_trials(&cfg, &net, json)

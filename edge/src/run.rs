@@ -4,7 +4,7 @@
 //! like a demonstration (leader = the reference the follower tracked) plus the chunks received
 //! and the controller state.
 //!
-//! With [`RunConfig::lockstep`] the cell runs in sim time instead: as fast as it can, and at
+//! With [`RunConfig::lockstep`] ([`Lockstep`]) the cell runs in sim time instead: as fast as it can, and at
 //! every observation it waits for the chunk answering it before stepping on, so a trial's
 //! outcome no longer depends on how busy the machine is (a policy-development tool for
 //! simulated cells; a real arm cannot wait, and the default loop never does).
@@ -54,16 +54,19 @@ pub struct RunConfig {
     /// Ask the brain for a chunk every this many camera frames (an observation is published
     /// on those frames only). Default 1: every frame, as temporal ensembling expects.
     pub query_every: u64,
-    /// Sim-time trials: no pacing to the wall clock; at every observation the loop waits (up
-    /// to [`LOCKSTEP_WAIT_S`]) for the chunk answering it, which then applies from the next
-    /// tick (1 ms of latency in sim time, or [`RunConfig::lockstep_latency_s`]). Recording
-    /// messages are queued blocking, never dropped.
-    /// Default false (real time).
-    pub lockstep: bool,
-    /// Lockstep only: each chunk applies this long (sim time) after the observation it
-    /// answers instead of from the next tick, a fixed stand-in for a real-time round trip
-    /// [s]. Default 0.
-    pub lockstep_latency_s: f64,
+    /// Sim-time trials instead of real time. Default `None` (real time).
+    pub lockstep: Option<Lockstep>,
+}
+
+/// Sim-time trials: no pacing to the wall clock; at every observation the loop waits (up to
+/// [`LOCKSTEP_WAIT_S`]) for the chunk answering it, which then applies from the next tick (1 ms
+/// of latency in sim time), or `latency_s` after its observation. Recording messages are queued
+/// blocking, never dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Lockstep {
+    /// Each chunk applies this long (sim time) after the observation it answers, a fixed
+    /// stand-in for a real round trip; 0 = from the next tick [s].
+    pub latency_s: f64,
 }
 
 /// Longest wait of a lockstep trial for the chunk answering one observation [s]; after it the
@@ -80,8 +83,7 @@ impl RunConfig {
             chunk_capacity: 32,
             settle_s: 0.5,
             query_every: 1,
-            lockstep: false,
-            lockstep_latency_s: 0.0,
+            lockstep: None,
         }
     }
 
@@ -101,15 +103,11 @@ impl RunConfig {
         if self.chunk_capacity == 0 {
             return Err(EdgeError::Config("chunk capacity must be ≥ 1".into()));
         }
-        if !(self.lockstep_latency_s.is_finite() && self.lockstep_latency_s >= 0.0) {
+        if let Some(l) = self.lockstep
+            && !(l.latency_s.is_finite() && l.latency_s >= 0.0)
+        {
             return Err(EdgeError::Config(
                 "--lockstep-latency-ms must be ≥ 0".into(),
-            ));
-        }
-        if self.lockstep_latency_s > 0.0 && !self.lockstep {
-            return Err(EdgeError::Config(
-                "--lockstep-latency-ms needs --lockstep (in real time the latency is the real one)"
-                    .into(),
             ));
         }
         if self.query_every == 0 {
@@ -382,7 +380,7 @@ impl Trial<'_> {
         let mut lp = Loop {
             blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
             delayed: std::collections::VecDeque::new(),
-            latency_s: cfg.lockstep_latency_s,
+            latency_s: cfg.lockstep.map_or(0.0, |l| l.latency_s),
             mode: Mode::Hold,
             reason: "no chunk yet".to_owned(),
             hold: Reference::zeros(spec.dof()),
@@ -427,7 +425,7 @@ impl Trial<'_> {
             round_trip_s: percentiles(&mut lp.round_trips),
             wire_s: percentiles(&mut lp.wire),
             late_ticks,
-            lockstep: cfg.lockstep,
+            lockstep: cfg.lockstep.is_some(),
             path,
             dropped: recording.dropped,
         })
@@ -451,7 +449,7 @@ struct Loop {
     blender: Blender,
     /// Lockstep with a latency: chunks taken, not yet due (in observation order).
     delayed: std::collections::VecDeque<Chunk>,
-    /// [`RunConfig::lockstep_latency_s`].
+    /// [`Lockstep::latency_s`] (0 in real time).
     latency_s: f64,
     mode: Mode,
     reason: String,
@@ -588,7 +586,7 @@ impl Loop {
         let mut late = 0u64;
         let mut success_since: Option<f64> = None;
         let mut brain_was_alive = io.brains.count() > 0;
-        let lockstep = cfg.lockstep;
+        let lockstep = cfg.lockstep.is_some();
         // Ticks between observations (the recorder publishes every `query_every`-th frame).
         let ticks_per_observation = ticks_per_frame * cfg.query_every.max(1);
         cell.read_joints(Role::Follower, &mut qf, &mut vf);
@@ -613,14 +611,12 @@ impl Loop {
             while let Ok(chunk) = io.rx.try_recv() {
                 self.take(chunk, t, stamp_ns, tap, lockstep);
             }
-            while self
+            let latency_s = self.latency_s;
+            while let Some(c) = self
                 .delayed
-                .front()
-                .is_some_and(|c| c.t0_s + self.latency_s <= t + 1e-9)
+                .pop_front_if(|c| c.t0_s + latency_s <= t + 1e-9)
             {
-                if let Some(c) = self.delayed.pop_front() {
-                    self.blender.push(c);
-                }
+                self.blender.push(c);
             }
             self.blender.prune(t);
 
@@ -750,19 +746,15 @@ mod tests {
     }
 
     #[test]
-    fn a_lockstep_latency_needs_lockstep_and_must_be_non_negative() {
+    fn a_lockstep_latency_must_be_non_negative() {
         let mut cfg = config();
         cfg.validate().expect("defaults are valid");
-        cfg.lockstep_latency_s = 0.012;
-        let e = cfg
-            .validate()
-            .expect_err("latency without lockstep")
-            .to_string();
-        assert!(e.contains("--lockstep-latency-ms needs --lockstep"), "{e}");
-        cfg.lockstep = true;
-        cfg.validate().expect("lockstep with a latency");
+        for ok in [0.0, 0.012] {
+            cfg.lockstep = Some(Lockstep { latency_s: ok });
+            cfg.validate().expect("lockstep with a latency");
+        }
         for bad in [-0.001, f64::NAN, f64::INFINITY] {
-            cfg.lockstep_latency_s = bad;
+            cfg.lockstep = Some(Lockstep { latency_s: bad });
             let e = cfg.validate().expect_err("bad latency").to_string();
             assert!(e.contains("must be ≥ 0"), "{bad}: {e}");
         }

@@ -14,8 +14,8 @@ use std::time::Duration;
 use bilat_schemas::msg::{EdgeStatus, JointState};
 
 mod common;
-use common::replay::{ReplayBrain, only_mcap, topic};
-use common::{bin, collect, text, tmp};
+use common::replay::{ReplayBrain, demonstration, only_mcap, topic};
+use common::{bin, text, tmp};
 
 /// What one lockstep trial gave.
 struct Trial {
@@ -83,15 +83,12 @@ fn lockstep_trials_answer_every_observation_and_replay_exactly() {
     let robot = "lockstep-1";
     let (instruction, seed) = ("strongly grasp the cup", "7");
     let demo_dir = tmp("lockstep-demo");
-    collect(
+    let (_, leader) = demonstration(
         "cup-stacking",
         instruction,
-        1,
         seed.parse().expect("seed"),
         &demo_dir,
     );
-    let leader: Vec<JointState> = topic(&only_mcap(&demo_dir), "/leader/joint_state");
-    assert!(leader.len() > 5000);
 
     let brain = ReplayBrain::start(26_000, robot);
     let runs: Vec<Trial> = [

@@ -11,27 +11,21 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use bilat_schemas::msg::JointState;
-
 mod common;
-use common::replay::{ReplayBrain, grasp_torque_nm, only_mcap, topic};
-use common::{bin, collect, text, tmp};
+use common::replay::{ReplayBrain, demonstration, grasp_torque_nm, only_mcap};
+use common::{bin, text, tmp};
 
 #[test]
 fn replaying_a_demonstration_through_the_closed_loop_stacks_the_cup() {
     let robot = "replay-1";
     let (instruction, seed) = ("strongly grasp the cup", "7");
     let demo_dir = tmp("replay-demo");
-    collect(
+    let (demo, leader) = demonstration(
         "cup-stacking",
         instruction,
-        1,
         seed.parse().expect("seed"),
         &demo_dir,
     );
-    let demo = only_mcap(&demo_dir);
-    let leader: Vec<JointState> = topic(&demo, "/leader/joint_state");
-    assert!(leader.len() > 5000);
 
     let brain = ReplayBrain::start(22_000, robot);
     let endpoint = brain.endpoint.clone();

@@ -13,8 +13,8 @@ use bilat_schemas::msg::{EpisodeMeta, JointState};
 use bilat_schemas::robot::RobotSpec;
 
 mod common;
-use common::replay::{ReplayBrain, grasp_torque_nm, only_mcap, topic};
-use common::{bin, collect, text, tmp};
+use common::replay::{ReplayBrain, demonstration, grasp_torque_nm, only_mcap, topic};
+use common::{bin, text, tmp};
 
 #[test]
 fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() {
@@ -28,21 +28,12 @@ fn replaying_a_sponge_demonstration_through_the_closed_loop_twists_the_sponge() 
     let dof = spec.dof();
     assert_eq!(dof, 14);
     let demo_dir = tmp("sponge-replay-demo");
-    let o = collect(
+    let (demo, leader) = demonstration(
         "sponge-twisting",
         instruction,
-        1,
         seed.parse().expect("seed"),
         &demo_dir,
     );
-    assert!(
-        text(&o).contains("1/1 episodes twisted the sponge"),
-        "the demonstration itself failed:\n{}",
-        text(&o)
-    );
-    let demo = only_mcap(&demo_dir);
-    let leader: Vec<JointState> = topic(&demo, "/leader/joint_state");
-    assert!(leader.len() > 5000);
     assert_eq!(leader[0].position.len(), dof);
 
     let brain = ReplayBrain::start(24_000, robot);

@@ -31,6 +31,25 @@ pub fn only_mcap(dir: &Path) -> PathBuf {
     files[0].clone()
 }
 
+/// Records one demonstration of `task` (seed `seed`) with `bilat-edge collect` into `dir`,
+/// which must succeed: returns its MCAP and its leader stream (what the perfect policy serves).
+pub fn demonstration(
+    task: &str,
+    instruction: &str,
+    seed: u64,
+    dir: &Path,
+) -> (PathBuf, Vec<JointState>) {
+    let log = super::text(&super::collect(task, instruction, 1, seed, dir));
+    assert!(
+        log.contains("1/1 episodes "),
+        "the demonstration itself failed:\n{log}"
+    );
+    let demo = only_mcap(dir);
+    let leader: Vec<JointState> = topic(&demo, "/leader/joint_state");
+    assert!(leader.len() > 5000, "{} leader samples", leader.len());
+    (demo, leader)
+}
+
 /// Mean follower torque of the joints `grippers` (stream indices) in a recording's grasp
 /// window, from 0.3 s after its start (the squeeze has built up) to its end [N·m].
 pub fn grasp_torque_nm(path: &Path, grippers: &[usize]) -> f64 {
