@@ -128,20 +128,38 @@ pub fn peak_rss_mib() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// The PyTorch reference (`brain/bench/act_torch.py`).
+const TORCH_SCRIPT: &str = include_str!("../bench/act_torch.py");
+
 /// Runs the PyTorch reference on the same config; `None` (with a note) when it cannot run.
 pub fn measure_torch(python: &Path, cfg: &ActConfig) -> Result<Figures, String> {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/act_torch.py");
-    let cfg_path = std::env::temp_dir().join(format!("bilat-bench-{}.json", std::process::id()));
-    std::fs::write(
-        &cfg_path,
-        serde_json::to_string(cfg).map_err(|e| e.to_string())?,
-    )
-    .map_err(|e| e.to_string())?;
-    let out = std::process::Command::new(python)
-        .arg(&script)
-        .arg(&cfg_path)
-        .output();
+    // The script is compiled in, so the bench runs from any directory and any copy of the
+    // binary (a path baked in at build time breaks once the tree that built it moves).
+    let tmp = std::env::temp_dir();
+    let script = tmp.join(format!("bilat-bench-{}.py", std::process::id()));
+    let cfg_path = tmp.join(format!("bilat-bench-{}.json", std::process::id()));
+    let written = std::fs::write(&script, TORCH_SCRIPT).and_then(|()| {
+        std::fs::write(
+            &cfg_path,
+            serde_json::to_string(cfg).map_err(std::io::Error::other)?,
+        )
+    });
+    let out = written
+        .map_err(|e| {
+            format!(
+                "cannot write the reference's files to {}: {e}",
+                tmp.display()
+            )
+        })
+        .map(|()| {
+            std::process::Command::new(python)
+                .arg(&script)
+                .arg(&cfg_path)
+                .output()
+        });
+    std::fs::remove_file(&script).ok();
     std::fs::remove_file(&cfg_path).ok();
+    let out = out?;
     let out = out.map_err(|e| format!("cannot run {}: {e}", python.display()))?;
     if !out.status.success() {
         return Err(format!(

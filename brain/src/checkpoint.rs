@@ -5,6 +5,12 @@
 //!
 //! Both files are written to temporary names and renamed, so an interrupted save (Ctrl-C, a
 //! crash) leaves the previous checkpoint intact.
+//!
+//! An **ensemble** is a folder with `ensemble.json` naming member checkpoint folders (relative
+//! to it; `train --members K` writes `member-0` … `member-{K−1}`, one training seed each).
+//! Members must agree in everything but their weights and training progress (same data, config,
+//! encoder, robot), and serving averages their predictions. [`read_meta`] and [`load_members`]
+//! take either kind of folder.
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +30,15 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const WEIGHTS: &str = "model.safetensors";
 /// Metadata file name.
 pub const META: &str = "checkpoint.json";
+/// The file that makes a folder an ensemble.
+pub const ENSEMBLE: &str = "ensemble.json";
+
+/// `ensemble.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct EnsembleFile {
+    /// Member checkpoint folders, relative to the ensemble's folder.
+    members: Vec<PathBuf>,
+}
 
 /// Everything but the weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -163,8 +178,80 @@ pub fn save(dir: &Path, varmap: &VarMap, meta: &CheckpointMeta) -> Result<(), Br
     Ok(())
 }
 
-/// Reads and validates the metadata of a checkpoint folder.
+/// The checkpoint folders `dir` stands for: the members its `ensemble.json` lists, or `dir`
+/// itself.
+pub fn member_dirs(dir: &Path) -> Result<Vec<PathBuf>, BrainError> {
+    let path = dir.join(ENSEMBLE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![dir.to_owned()]),
+        Err(e) => return Err(io(&path)(e)),
+    };
+    let file: EnsembleFile = serde_json::from_str(&text).map_err(|e| {
+        BrainError::Checkpoint(format!(
+            "{}: not a valid ensemble list: {e}",
+            path.display()
+        ))
+    })?;
+    if file.members.is_empty() {
+        return Err(BrainError::Checkpoint(format!(
+            "{}: an ensemble needs at least one member",
+            path.display()
+        )));
+    }
+    Ok(file.members.iter().map(|m| dir.join(m)).collect())
+}
+
+/// Writes `dir/ensemble.json` naming `members` (folders inside `dir`, given relative to it).
+pub fn write_ensemble(dir: &Path, members: &[PathBuf]) -> Result<(), BrainError> {
+    let json = serde_json::to_string_pretty(&EnsembleFile {
+        members: members.to_vec(),
+    })
+    .map_err(|e| BrainError::Checkpoint(e.to_string()))?;
+    let path = dir.join(ENSEMBLE);
+    let tmp = dir.join(format!("{ENSEMBLE}.tmp"));
+    std::fs::write(&tmp, json).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))
+}
+
+/// Which part of two members' metadata differs, if any (weights and training progress may).
+fn member_difference(a: &CheckpointMeta, b: &CheckpointMeta) -> Option<&'static str> {
+    [
+        (a.act != b.act, "model configuration"),
+        (a.norm != b.norm, "normalisation (trained on other data?)"),
+        (a.encoder != b.encoder, "text encoder"),
+        (a.spec != b.spec, "robot"),
+        (a.cameras != b.cameras, "cameras"),
+        (a.instructions != b.instructions, "instructions"),
+        (a.dataset != b.dataset, "dataset settings"),
+    ]
+    .into_iter()
+    .find_map(|(differs, what)| differs.then_some(what))
+}
+
+/// Reads and validates the metadata of a checkpoint folder; for an ensemble, of its members,
+/// which must agree (the first member's is returned).
 pub fn read_meta(dir: &Path) -> Result<CheckpointMeta, BrainError> {
+    let dirs = member_dirs(dir)?;
+    let first = read_single_meta(&dirs[0])?;
+    for d in &dirs[1..] {
+        let m = read_single_meta(d)?;
+        if let Some(what) = member_difference(&first, &m) {
+            return Err(BrainError::Checkpoint(format!(
+                "ensemble {}: member {} differs from {} in its {what}; an ensemble averages \
+                 models trained on the same data with the same settings (`bilat-brain train \
+                 --members K` trains one)",
+                dir.display(),
+                d.display(),
+                dirs[0].display()
+            )));
+        }
+    }
+    Ok(first)
+}
+
+/// Reads and validates the metadata of one checkpoint folder.
+fn read_single_meta(dir: &Path) -> Result<CheckpointMeta, BrainError> {
     let path = dir.join(META);
     let text = std::fs::read_to_string(&path).map_err(|e| {
         BrainError::Checkpoint(format!(
@@ -195,10 +282,27 @@ pub struct Policy {
     pub dir: PathBuf,
 }
 
+/// Loads every member of a model folder (one for a plain checkpoint), after checking that
+/// the members agree ([`read_meta`]).
+pub fn load_members(dir: &Path, device: &Device) -> Result<Vec<Policy>, BrainError> {
+    read_meta(dir)?;
+    member_dirs(dir)?.iter().map(|d| load(d, device)).collect()
+}
+
 /// Loads a checkpoint: metadata, then a model of that config, then the weights into it. Missing
-/// or mis-shaped tensors are refused with the tensor's name.
+/// or mis-shaped tensors are refused with the tensor's name. An ensemble's folder is refused
+/// ([`load_members`] loads it).
 pub fn load(dir: &Path, device: &Device) -> Result<Policy, BrainError> {
-    let meta = read_meta(dir)?;
+    let members = member_dirs(dir)?;
+    if members.len() != 1 || members[0] != dir {
+        return Err(BrainError::Checkpoint(format!(
+            "{} is an ensemble of {} members ({ENSEMBLE}), not one checkpoint: give one of its \
+             member folders",
+            dir.display(),
+            members.len()
+        )));
+    }
+    let meta = read_single_meta(dir)?;
     let mut varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, device);
     let model = Act::new(&meta.act, vb)?;
@@ -308,6 +412,52 @@ mod tests {
             .to_vec1()
             .expect("v");
         assert_eq!(a, b);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    fn save_random(dir: &Path, m: &CheckpointMeta) {
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+        Act::new(&m.act, vb).expect("model");
+        save(dir, &varmap, m).expect("save");
+    }
+
+    #[test]
+    fn an_ensemble_folder_names_members_that_must_agree() {
+        let dir = tmp("ensemble");
+        let m = meta();
+        save_random(&dir.join("member-0"), &m);
+        // Training progress may differ between members.
+        let later = CheckpointMeta {
+            step: 9,
+            val_l1: None,
+            ..m.clone()
+        };
+        save_random(&dir.join("member-1"), &later);
+        let plain = dir.join("member-0");
+        assert_eq!(member_dirs(&plain).expect("plain"), vec![plain.clone()]);
+        write_ensemble(&dir, &["member-0".into(), "member-1".into()]).expect("write");
+        assert_eq!(member_dirs(&dir).expect("members").len(), 2);
+        assert_eq!(read_meta(&dir).expect("agree"), m);
+        assert_eq!(load_members(&dir, &Device::Cpu).expect("load").len(), 2);
+        let e = load(&dir, &Device::Cpu)
+            .err()
+            .expect("one checkpoint only")
+            .to_string();
+        assert!(e.contains("ensemble of 2 members"), "{e}");
+        // A member trained on other data.
+        let mut other = m.clone();
+        other.norm.state_mean[0] = 1.0;
+        save_random(&dir.join("member-1"), &other);
+        let e = read_meta(&dir).expect_err("differs").to_string();
+        assert!(e.contains("member-1") && e.contains("normalisation"), "{e}");
+        // No members, a missing member.
+        write_ensemble(&dir, &[]).expect("write");
+        let e = read_meta(&dir).expect_err("empty").to_string();
+        assert!(e.contains("at least one member"), "{e}");
+        write_ensemble(&dir, &["member-0".into(), "member-9".into()]).expect("write");
+        let e = read_meta(&dir).expect_err("missing").to_string();
+        assert!(e.contains("member-9"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 

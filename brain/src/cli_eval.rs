@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context as _;
 use bilat_brain::closed_loop::{self, EvalConfig};
-use bilat_brain::demo::{self, DEMO_TRAIN_STEPS, DemoConfig};
+use bilat_brain::demo::{self, DEMO_MEMBERS, DEMO_TRAIN_STEPS, DemoConfig};
 use bilat_brain::text::EncoderKind;
 
 /// `bilat-brain evaluate`.
@@ -97,6 +97,11 @@ pub struct DemoArgs {
     /// Training steps per model.
     #[arg(long, default_value_t = DEMO_TRAIN_STEPS)]
     train_steps: u64,
+    /// Training seeds per model, averaged when served (`bilat-brain train --members`): each
+    /// one costs a training. In lockstep trials on the demo's data, one seed picked 0–2 cups
+    /// of 10, the mean of four 6/10 (ARCHITECTURE.md, "Policy status").
+    #[arg(long, default_value_t = DEMO_MEMBERS, value_parser = clap::value_parser!(u16).range(1..=64))]
+    members: u16,
     /// Extra argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta --train-arg=1.
     #[arg(long, allow_hyphen_values = true)]
     train_arg: Vec<String>,
@@ -181,6 +186,7 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
         demos: a.demos,
         demo_seed: a.demo_seed,
         train_steps: a.train_steps,
+        members: a.members,
         train_args: a.train_arg,
         encoders: a.encoders,
         trials: a.trials,

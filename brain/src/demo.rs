@@ -30,6 +30,9 @@ use crate::text::{self, EncoderKind};
 
 /// Training steps of every demo model (`--train-steps` overrides).
 pub const DEMO_TRAIN_STEPS: u64 = 3000;
+/// Training seeds averaged per demo model (`train --members`; `--members` overrides): two
+/// keep the demo within its 30 minutes (training takes twice as long as one model's).
+pub const DEMO_MEMBERS: u16 = 2;
 /// Demonstrations per instruction.
 pub const DEMO_EPISODES: usize = 3;
 /// The soft instruction of cup stacking.
@@ -106,6 +109,8 @@ pub struct DemoConfig {
     pub demo_seed: u64,
     /// Training steps per model. Default [`DEMO_TRAIN_STEPS`].
     pub train_steps: u64,
+    /// Ensemble members per model (`train --members`). Default [`DEMO_MEMBERS`].
+    pub members: u16,
     /// Extra arguments for every `bilat-brain train` (e.g. `--beta 1`).
     pub train_args: Vec<String>,
     /// Encoders to train; empty = `none`, `hashed` and every encoder whose files are here.
@@ -132,6 +137,7 @@ impl Default for DemoConfig {
             demos: DEMO_EPISODES,
             demo_seed: 0,
             train_steps: DEMO_TRAIN_STEPS,
+            members: DEMO_MEMBERS,
             train_args: Vec::new(),
             encoders: Vec::new(),
             trials: 5,
@@ -324,8 +330,13 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
     clock.stage(
         2,
         &format!(
-            "training {} model(s) for {} steps each (bilat-brain train): {}",
+            "training {} model(s), {} for {} steps each (bilat-brain train --members): {}",
             encoders.len(),
+            if cfg.members == 1 {
+                "one seed".to_owned()
+            } else {
+                format!("the mean of {} seeds", cfg.members)
+            },
             cfg.train_steps,
             encoders
                 .iter()
@@ -362,6 +373,7 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
             .arg("--out")
             .arg(&dir)
             .args(["--steps", &cfg.train_steps.to_string()])
+            .args(["--members", &cfg.members.to_string()])
             .args(&cfg.train_args);
         // The command without the executable, and the demonstrations it read: what makes the
         // checkpoint.

@@ -112,6 +112,13 @@ enum Command {
         /// sampling): the same seed, data and flags give the same weights on this machine.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Train an ensemble of K models, one per seed (--seed, --seed + 1, …), into
+        /// OUT/member-0 … OUT/member-{K−1}, and write OUT/ensemble.json: serve, evaluate and
+        /// the demo then average the members' predictions. Takes K times as long. The models
+        /// of one setting differ from seed to seed more than settings differ (see
+        /// ARCHITECTURE.md, "Policy status"); their mean strays less.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u16).range(1..=64))]
+        members: u16,
         /// Initialise the ResNet-18 backbone (paper config) from a torchvision/timm safetensors file.
         #[arg(long)]
         backbone_weights: Option<PathBuf>,
@@ -329,8 +336,30 @@ fn pin_thread_count() {
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// mimalloc's `mi_option_purge_delay` (its index in `mi_option_t`, mimalloc.h 3.x; the Rust
+/// bindings name no constant for it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Keeps freed memory mapped instead of handing it back to the kernel after mimalloc's default
+/// 10 ms (`MIMALLOC_PURGE_DELAY`, when the user sets it, wins). A training step or a batched
+/// pass frees its activations and allocates the same sizes again at once; purged, every pass
+/// page-faults them in again and the kernel zeroes each page (`clear_page_erms`, 27 % of a
+/// `paper`-config bench run in `perf`). Measured, `bilat-brain bench --paper`, batch 8: a
+/// training step 17.8 → 14.0 s, inference 4.5 → 3.5 s; the `cpu` config within the noise
+/// (sessions 11 and 14). The process keeps its peak memory, which a training or serving loop
+/// needs again on its next pass anyway.
+#[allow(unsafe_code)] // the one call into mimalloc's C API
+fn keep_freed_memory() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: `mi_option_set` stores an integer option; called first thing in `main`,
+        // before any other thread exists.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    }
+}
+
 fn main() -> ExitCode {
     pin_thread_count();
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
@@ -367,6 +396,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             bad_files,
             no_dabi,
             seed,
+            members,
             backbone_weights,
             beta,
             transition_fraction,
@@ -460,67 +490,125 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 })
                 .context("cannot install the Ctrl-C handler")?;
             }
-            let cfg = TrainConfig {
-                steps,
-                eval_every,
-                checkpoint_every,
-                seed,
-                resume,
-                backbone_weights,
-                transition_fraction,
-                velocity_noise,
-                torque_noise,
-                angle_noise_rad: angle_noise,
-                gripper_angle_noise_rad: gripper_angle_noise,
-                gripper_torque_noise_nm: gripper_torque_noise,
-                lr_schedule,
-                workers,
-                ..TrainConfig::default()
+            let members = usize::from(members);
+            if members == 1 && out.join(checkpoint::ENSEMBLE).exists() {
+                anyhow::bail!(
+                    "{} holds an ensemble ({}): train it with --members N (each member resumes with --resume), or use a new --out",
+                    out.display(),
+                    checkpoint::ENSEMBLE
+                );
+            }
+            if members > 1 && out.join(checkpoint::META).exists() {
+                anyhow::bail!(
+                    "{} holds a single checkpoint; an ensemble (--members {members}) needs a new --out",
+                    out.display()
+                );
+            }
+            let member_dirs: Vec<PathBuf> = if members == 1 {
+                vec![out.clone()]
+            } else {
+                (0..members)
+                    .map(|i| out.join(format!("member-{i}")))
+                    .collect()
             };
-            let bar = ProgressBar::new(steps);
-            bar.set_style(
-                ProgressStyle::with_template(
-                    "[{elapsed_precise}] {bar:30} {pos}/{len} steps (ETA {eta}) {msg}",
-                )
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-            );
-            let mut last_val = String::new();
-            let report =
-                train::train(&ds, &act, &mut cache, &cfg, &out, &stop, &mut |e| match e {
-                    Event::Step {
-                        step,
-                        l1,
-                        kl,
-                        samples_per_s,
-                    } => {
-                        bar.set_position(step);
-                        bar.set_message(format!(
-                            "l1 {l1:.4} kl {kl:.4} {samples_per_s:.1} samples/s{last_val}"
-                        ));
-                    }
-                    Event::Eval { step, val_l1 } => {
-                        last_val = format!(" val {val_l1:.4}");
-                        if bar.is_hidden() {
-                            println!("step {step}: validation L1 {val_l1:.4}");
+            let mut trained = Vec::new();
+            for (i, member_out) in member_dirs.iter().enumerate() {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let seed = seed + i as u64;
+                if members > 1 {
+                    println!(
+                        "member {}/{members}: seed {seed}, {}",
+                        i + 1,
+                        member_out.display()
+                    );
+                }
+                let cfg = TrainConfig {
+                    steps,
+                    eval_every,
+                    checkpoint_every,
+                    seed,
+                    resume,
+                    backbone_weights: backbone_weights.clone(),
+                    transition_fraction,
+                    velocity_noise,
+                    torque_noise,
+                    angle_noise_rad: angle_noise,
+                    gripper_angle_noise_rad: gripper_angle_noise,
+                    gripper_torque_noise_nm: gripper_torque_noise,
+                    lr_schedule,
+                    workers,
+                    ..TrainConfig::default()
+                };
+                let bar = ProgressBar::new(steps);
+                bar.set_style(
+                    ProgressStyle::with_template(
+                        "[{elapsed_precise}] {bar:30} {pos}/{len} steps (ETA {eta}) {msg}",
+                    )
+                    .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                );
+                let mut last_val = String::new();
+                let report = train::train(
+                    &ds,
+                    &act,
+                    &mut cache,
+                    &cfg,
+                    member_out,
+                    &stop,
+                    &mut |e| match e {
+                        Event::Step {
+                            step,
+                            l1,
+                            kl,
+                            samples_per_s,
+                        } => {
+                            bar.set_position(step);
+                            bar.set_message(format!(
+                                "l1 {l1:.4} kl {kl:.4} {samples_per_s:.1} samples/s{last_val}"
+                            ));
                         }
+                        Event::Eval { step, val_l1 } => {
+                            last_val = format!(" val {val_l1:.4}");
+                            if bar.is_hidden() {
+                                println!("step {step}: validation L1 {val_l1:.4}");
+                            }
+                        }
+                        Event::Saved { .. } => {}
+                    },
+                )?;
+                bar.finish_and_clear();
+                println!(
+                    "{} after {} steps: validation L1 {} → {}; checkpoint in {}",
+                    if report.interrupted {
+                        "stopped"
+                    } else {
+                        "done"
+                    },
+                    report.steps,
+                    report
+                        .first_val_l1
+                        .map_or("-".into(), |v| format!("{v:.4}")),
+                    report.last_val_l1.map_or("-".into(), |v| format!("{v:.4}")),
+                    member_out.display()
+                );
+                trained.push(PathBuf::from(format!("member-{i}")));
+            }
+            if members > 1 {
+                // Every member trained so far, an interrupted one included (it saved a usable
+                // checkpoint), so that a stopped run still serves.
+                checkpoint::write_ensemble(&out, &trained)?;
+                println!(
+                    "ensemble of {} member(s) in {}{}",
+                    trained.len(),
+                    out.display(),
+                    if trained.len() < members {
+                        format!(" (stopped before the other {})", members - trained.len())
+                    } else {
+                        String::new()
                     }
-                    Event::Saved { .. } => {}
-                })?;
-            bar.finish_and_clear();
-            println!(
-                "{} after {} steps: validation L1 {} → {}; checkpoint in {}",
-                if report.interrupted {
-                    "stopped"
-                } else {
-                    "done"
-                },
-                report.steps,
-                report
-                    .first_val_l1
-                    .map_or("-".into(), |v| format!("{v:.4}")),
-                report.last_val_l1.map_or("-".into(), |v| format!("{v:.4}")),
-                out.display()
-            );
+                );
+            }
             Ok(())
         }
         Command::Bench {
@@ -603,8 +691,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             trace,
         } => {
             let device = candle_core::Device::Cpu;
-            let policy = checkpoint::load(&model, &device)?;
-            let meta = &policy.meta;
+            let members = checkpoint::load_members(&model, &device)?;
+            let meta = &members[0].meta;
             let mut cache = bilat_brain::serve::encoder_for(meta, encoder_dir)?;
             let ds_cfg = DatasetConfig {
                 val_fraction: 0.0,
@@ -621,33 +709,51 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             // Evaluate everything, normalised with the checkpoint's statistics.
             ds.norm = meta.norm.clone();
             std::mem::swap(&mut ds.train, &mut ds.val);
-            let l1 = train::validate(&policy.model, &ds, &mut cache, samples, workers, &device)?;
-            println!(
-                "{}: {} episodes, {} of {} samples, L1 (normalised, z = 0) {}",
-                model.display(),
-                ds.episodes.len(),
-                samples.min(ds.len(true)),
-                ds.len(true),
-                l1.map_or("-".into(), |v| format!("{v:.4}"))
-            );
-            let sens = train::instruction_sensitivity(
-                &policy.model,
-                &ds,
-                &mut cache,
-                &meta.norm,
-                true,
-                samples,
-                &device,
-            )?;
-            println!(
-                "predicted grip torque at the end of the chunk (−τ of the leader gripper, the follower's force reference) on the same grasp-onset observations, by instruction:"
-            );
-            for (instr, tau, n) in sens {
-                println!("  {instr:<32} {tau:7.4} N·m  ({n} samples)");
+            if members.len() > 1 {
+                println!(
+                    "{} is an ensemble of {} members; each is evaluated on its own (serving averages them)",
+                    model.display(),
+                    members.len()
+                );
             }
-            if let Some(path) = trace {
-                let rows = train::trace(&policy.model, &ds, &mut cache, true, 10, &path, &device)?;
-                println!("trace: {rows} rows in {}", path.display());
+            for policy in &members {
+                let meta = &policy.meta;
+                let l1 =
+                    train::validate(&policy.model, &ds, &mut cache, samples, workers, &device)?;
+                println!(
+                    "{}: {} episodes, {} of {} samples, L1 (normalised, z = 0) {}",
+                    policy.dir.display(),
+                    ds.episodes.len(),
+                    samples.min(ds.len(true)),
+                    ds.len(true),
+                    l1.map_or("-".into(), |v| format!("{v:.4}"))
+                );
+                let sens = train::instruction_sensitivity(
+                    &policy.model,
+                    &ds,
+                    &mut cache,
+                    &meta.norm,
+                    true,
+                    samples,
+                    &device,
+                )?;
+                println!(
+                    "predicted grip torque at the end of the chunk (−τ of the leader gripper, the follower's force reference) on the same grasp-onset observations, by instruction:"
+                );
+                for (instr, tau, n) in sens {
+                    println!("  {instr:<32} {tau:7.4} N·m  ({n} samples)");
+                }
+                if let Some(path) = &trace {
+                    let path = if members.len() > 1 {
+                        let name = policy.dir.file_name().unwrap_or_default().to_string_lossy();
+                        path.with_extension(format!("{name}.csv"))
+                    } else {
+                        path.clone()
+                    };
+                    let rows =
+                        train::trace(&policy.model, &ds, &mut cache, true, 10, &path, &device)?;
+                    println!("trace: {rows} rows in {}", path.display());
+                }
             }
             Ok(())
         }
@@ -668,9 +774,9 @@ fn serve(
     net: &NetArgs,
 ) -> anyhow::Result<()> {
     use bilat_brain::serve::{Model, ServeOptions, Server, encoder_for};
-    let policy = checkpoint::load(model, &candle_core::Device::Cpu)?;
-    let cache = encoder_for(&policy.meta, encoder_dir)?;
-    let model = Model::new(policy, cache, period_s)?.with_workers(workers);
+    let members = checkpoint::load_members(model, &candle_core::Device::Cpu)?;
+    let cache = encoder_for(&members[0].meta, encoder_dir)?;
+    let model = Model::ensemble(model, members, cache, period_s)?.with_workers(workers);
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
@@ -685,8 +791,13 @@ fn serve(
         stats_every: None,
     };
     let line = format!(
-        "serving {} (encoder {}, {} dims; robot {}, cameras {}) to robots {} as {}, batches of up to {max_batch}, on Zenoh {}",
+        "serving {}{} (encoder {}, {} dims; robot {}, cameras {}) to robots {} as {}, batches of up to {max_batch}, on Zenoh {}",
         model.id(),
+        if model.members() > 1 {
+            format!(", the mean of {} members", model.members())
+        } else {
+            String::new()
+        },
         model.encoder().name,
         model.encoder().dim,
         model.meta().spec.model,
@@ -734,4 +845,60 @@ fn serve(
     let s = server.stop();
     println!("stopped: {s}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::keep_freed_memory;
+
+    /// Minor page faults of the calling thread so far (`/proc/thread-self/stat`, field 10).
+    fn minor_faults() -> u64 {
+        let stat = std::fs::read_to_string("/proc/thread-self/stat").expect("procfs");
+        let after_name = &stat[stat.rfind(')').expect("stat line") + 2..];
+        after_name
+            .split_whitespace()
+            .nth(7)
+            .and_then(|f| f.parse().ok())
+            .expect("minflt field")
+    }
+
+    /// Faults taken by touching a fresh 256 MiB block once its predecessor of the same size has
+    /// been freed and left alone for longer than mimalloc's purge delay.
+    fn faults_of_a_reallocation() -> u64 {
+        const BYTES: usize = 256 << 20;
+        let touch = || {
+            let mut v = vec![0u8; BYTES];
+            for i in (0..BYTES).step_by(4096) {
+                v[i] = 1;
+            }
+            std::hint::black_box(&v);
+        };
+        touch();
+        // Other work after the delay: mimalloc purges lazily, from later allocations.
+        for _ in 0..30 {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            let v: Vec<Vec<u8>> = (0..1000).map(|i| vec![0; 64 + i]).collect();
+            std::hint::black_box(&v);
+            std::hint::black_box(vec![0u8; 4 << 20]);
+        }
+        let before = minor_faults();
+        touch();
+        minor_faults() - before
+    }
+
+    /// The option index really is mimalloc's purge delay: freed memory stays mapped.
+    #[test]
+    fn freed_memory_stays_mapped() {
+        let purged = std::thread::spawn(faults_of_a_reallocation)
+            .join()
+            .expect("allocating thread");
+        keep_freed_memory();
+        let kept = std::thread::spawn(faults_of_a_reallocation)
+            .join()
+            .expect("allocating thread");
+        assert!(
+            kept * 4 < purged,
+            "re-allocating 256 MiB faulted {purged} pages with mimalloc's default purging and {kept} with it off"
+        );
+    }
 }

@@ -45,7 +45,7 @@ use sha2::{Digest, Sha256};
 use zenoh::Wait as _;
 
 use crate::BrainError;
-use crate::checkpoint::{CheckpointMeta, Policy, WEIGHTS};
+use crate::checkpoint::{self, CheckpointMeta, Policy, WEIGHTS};
 use crate::dataset::Normalization;
 use crate::text::{self, EmbeddingCache, EncoderConfig, EncoderKind};
 
@@ -96,14 +96,19 @@ pub fn encoder_for(
     Ok(cache)
 }
 
-/// `<checkpoint folder name>@<first 8 hex digits of the SHA-256 of model.safetensors>`.
+/// `<checkpoint folder name>@<first 8 hex digits of the SHA-256 of model.safetensors>`; for an
+/// ensemble, of its members' weights files one after the other.
 pub fn model_id(dir: &Path) -> Result<String, BrainError> {
-    let weights = dir.join(WEIGHTS);
-    let bytes = std::fs::read(&weights).map_err(|error| BrainError::Io {
-        path: weights.clone(),
-        error,
-    })?;
-    let hash = Sha256::digest(&bytes);
+    let mut hasher = Sha256::new();
+    for member in checkpoint::member_dirs(dir)? {
+        let weights = member.join(WEIGHTS);
+        let bytes = std::fs::read(&weights).map_err(|error| BrainError::Io {
+            path: weights.clone(),
+            error,
+        })?;
+        hasher.update(&bytes);
+    }
+    let hash = hasher.finalize();
     let hex: String = hash[..4].iter().fold(String::new(), |mut h, b| {
         use std::fmt::Write as _;
         let _ = write!(h, "{b:02x}");
@@ -378,9 +383,12 @@ impl ObservationCheck {
     }
 }
 
-/// The policy, its text encoder and what an [`ActionChunk`] needs besides the prediction.
+/// The policy (one checkpoint, or the members of an ensemble, whose predictions are
+/// averaged), its text encoder and what an [`ActionChunk`] needs besides the prediction.
 pub struct Model {
-    policy: Policy,
+    /// At least one; the members agree in everything but their weights
+    /// ([`checkpoint::read_meta`]).
+    members: Vec<Policy>,
     cache: EmbeddingCache,
     id: String,
     period_s: f64,
@@ -404,6 +412,31 @@ impl Model {
     /// `period_s` is the time between actions written into each chunk. The model id hashes
     /// the checkpoint's weights file.
     pub fn new(policy: Policy, cache: EmbeddingCache, period_s: f64) -> Result<Self, BrainError> {
+        let dir = policy.dir.clone();
+        Self::ensemble(&dir, vec![policy], cache, period_s)
+    }
+
+    /// The members of the model folder `dir` ([`checkpoint::load_members`]; one member is
+    /// a plain checkpoint): each chunk is the mean of the members' predictions. The model id
+    /// names the folder and hashes every member's weights.
+    pub fn ensemble(
+        dir: &Path,
+        members: Vec<Policy>,
+        cache: EmbeddingCache,
+        period_s: f64,
+    ) -> Result<Self, BrainError> {
+        let Some(policy) = members.first() else {
+            return Err(BrainError::Checkpoint("an ensemble without members".into()));
+        };
+        for m in &members[1..] {
+            if m.meta.act != policy.meta.act || m.meta.norm != policy.meta.norm {
+                return Err(BrainError::Checkpoint(format!(
+                    "ensemble member {} is not configured and normalised like {}",
+                    m.dir.display(),
+                    policy.dir.display()
+                )));
+            }
+        }
         policy.meta.check_encoder(cache.identity())?;
         if cache.dim() != policy.meta.act.language_dim {
             return Err(BrainError::Checkpoint(format!(
@@ -417,12 +450,12 @@ impl Model {
                 "period {period_s} s: must be positive"
             )));
         }
-        let id = model_id(&policy.dir)?;
+        let id = model_id(dir)?;
         let joint_names = policy.meta.spec.joint_names();
         let check = ObservationCheck::new(&policy.meta, period_s);
         Ok(Self {
             check,
-            policy,
+            members,
             cache,
             id,
             period_s,
@@ -445,9 +478,14 @@ impl Model {
         &self.id
     }
 
-    /// The checkpoint's metadata.
+    /// The checkpoint's metadata (an ensemble's first member's).
     pub fn meta(&self) -> &CheckpointMeta {
-        &self.policy.meta
+        &self.members[0].meta
+    }
+
+    /// How many models are averaged (1 for a plain checkpoint).
+    pub fn members(&self) -> usize {
+        self.members.len()
     }
 
     /// The encoder's identity.
@@ -497,7 +535,8 @@ impl Model {
         if b == 0 {
             return Ok(pass);
         }
-        let cfg = &self.policy.meta.act;
+        let meta = &self.members[0].meta;
+        let cfg = &meta.act;
         let d = cfg.state_dim;
         let state: Vec<f32> = used.iter().flat_map(|p| p.state.iter().copied()).collect();
         let images: Vec<f32> = used.iter().flat_map(|p| p.images.iter().copied()).collect();
@@ -512,15 +551,28 @@ impl Model {
         } else {
             Some(Tensor::from_vec(language, (b, lang_dim), &self.device)?)
         };
-        let out =
-            self.policy
+        // The members share one normalisation, so their mean is taken in normalised units.
+        let mut out: Option<Tensor> = None;
+        for m in &self.members {
+            let y = m
                 .model
                 .predict_parallel(&state, &images, language.as_ref(), self.workers)?;
+            out = Some(match out {
+                Some(sum) => (sum + y)?,
+                None => y,
+            });
+        }
+        let out = out.ok_or_else(|| BrainError::Checkpoint("no members".into()))?;
+        let out = if self.members.len() > 1 {
+            (out / self.members.len() as f64)?
+        } else {
+            out
+        };
         let (_, k, a) = out.dims3()?;
         let mut values: Vec<f32> = out.flatten_all()?.to_vec1()?;
         for (chunk, p) in values.chunks_exact_mut(k * a).zip(&used) {
             for row in chunk.chunks_exact_mut(a) {
-                self.policy.meta.norm.denormalize_action(row, &p.state_raw);
+                meta.norm.denormalize_action(row, &p.state_raw);
             }
         }
         let dof = self.joint_names.len();
@@ -1026,7 +1078,7 @@ mod tests {
 
     use super::*;
     use crate::act::{Act, ActConfig, Backbone};
-    use crate::checkpoint::{self, FORMAT_VERSION};
+    use crate::checkpoint::FORMAT_VERSION;
     use crate::dataset::DatasetConfig;
 
     const CAMS: [&str; 2] = ["overhead", "side"];
@@ -1166,6 +1218,79 @@ mod tests {
             .zip(b.angle.iter().chain(&b.velocity).chain(&b.torque))
             .map(|(x, y)| (x - y).abs())
             .fold(0.0, f64::max)
+    }
+
+    /// An ensemble's chunk is the mean of its members' chunks (relative actions are
+    /// denormalised against the same follower state, so the mean commutes with it), and its
+    /// id names the ensemble's folder.
+    #[test]
+    fn an_ensemble_serves_the_mean_of_its_members() {
+        let a = tiny_checkpoint("member-a", EncoderKind::Hashed);
+        let b = tiny_checkpoint("member-b", EncoderKind::Hashed);
+        let dir = std::env::temp_dir().join(format!("bilat-serve-ens-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let rel = |p: &Path| Path::new("..").join(p.file_name().unwrap());
+        checkpoint::write_ensemble(&dir, &[rel(&a), rel(&b)]).unwrap();
+        let members = checkpoint::load_members(&dir, &Device::Cpu).unwrap();
+        let cache = encoder_for(&members[0].meta, None).unwrap();
+        let mut ens = Model::ensemble(&dir, members, cache, DEFAULT_PERIOD_S).unwrap();
+        assert_eq!(ens.members(), 2);
+        let (mut ma, mut mb) = (model(&a), model(&b));
+        let input = prepared(&ens, "cell-1", 3, "softly grasp the cup");
+        let mean = ens
+            .infer(std::slice::from_ref(&input))
+            .unwrap()
+            .chunks
+            .remove(0)
+            .1;
+        let ca = ma
+            .infer(std::slice::from_ref(&input))
+            .unwrap()
+            .chunks
+            .remove(0)
+            .1;
+        let cb = mb
+            .infer(std::slice::from_ref(&input))
+            .unwrap()
+            .chunks
+            .remove(0)
+            .1;
+        assert!(
+            max_diff(&ca, &cb) > 1e-3,
+            "the members must differ for this test"
+        );
+        let halfway = ActionChunk {
+            angle: ca
+                .angle
+                .iter()
+                .zip(&cb.angle)
+                .map(|(x, y)| 0.5 * (x + y))
+                .collect(),
+            velocity: ca
+                .velocity
+                .iter()
+                .zip(&cb.velocity)
+                .map(|(x, y)| 0.5 * (x + y))
+                .collect(),
+            torque: ca
+                .torque
+                .iter()
+                .zip(&cb.torque)
+                .map(|(x, y)| 0.5 * (x + y))
+                .collect(),
+            ..ca.clone()
+        };
+        let diff = max_diff(&mean, &halfway);
+        assert!(diff < 1e-4, "ensemble vs mean of members: {diff}");
+        assert!(
+            mean.model_id.starts_with("bilat-serve-ens-"),
+            "{}",
+            mean.model_id
+        );
+        assert_ne!(mean.model_id, ca.model_id);
+        for d in [&a, &b, &dir] {
+            std::fs::remove_dir_all(d).ok();
+        }
     }
 
     #[test]
@@ -1314,8 +1439,7 @@ mod tests {
         let d = meta.act.state_dim;
         let state = Tensor::from_vec(p.state.clone(), (1, d), &Device::Cpu).unwrap();
         let images = Tensor::from_vec(p.images.clone(), (1, 2, 3, HW, HW), &Device::Cpu).unwrap();
-        let raw: Vec<f32> = m
-            .policy
+        let raw: Vec<f32> = m.members[0]
             .model
             .predict(&state, &images, None)
             .unwrap()

@@ -123,7 +123,43 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
     };
     let first = biact("biact", "3");
     assert!(first == biact("biact-again", "3"), "seed 3 twice");
-    assert!(first != biact("biact-other", "4"), "seeds 3 and 4");
+    let other = biact("biact-other", "4");
+    assert!(first != other, "seeds 3 and 4");
+    // An ensemble of two is those two trainings, seeds 3 and 4, and offline evaluation takes
+    // its folder (member by member).
+    let ens = dir.join("biact-ensemble");
+    let e = ens.to_str().expect("utf8");
+    let o = train(
+        d,
+        "none",
+        e,
+        "20",
+        &["--eval-every", "20", "--seed", "3", "--members", "2"],
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("ensemble of 2 member(s)"), "{t}");
+    let member = |i: usize| {
+        std::fs::read(ens.join(format!("member-{i}/model.safetensors"))).expect("member weights")
+    };
+    assert!(
+        member(0) == first && member(1) == other,
+        "members are seeds 3 and 4"
+    );
+    let o = brain(&["eval-offline", "--model", e, "--data", d]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(
+        t.contains("ensemble of 2 members") && t.contains("member-1"),
+        "{t}"
+    );
+    let o = train(d, "none", e, "30", &["--resume"]);
+    assert!(
+        !o.status.success(),
+        "an ensemble folder is not one checkpoint to resume"
+    );
+    let o = train(d, "none", e, "30", &["--resume", "--members", "2"]);
+    assert!(o.status.success(), "each member resumes: {}", text(&o));
     // A policy can see some of the cameras or none; the checkpoint names them, and offline
     // evaluation picks the same ones from the recordings.
     for (name, cameras, want) in [
