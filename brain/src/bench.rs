@@ -672,10 +672,10 @@ pub fn run_serve(
         demo_checkpoint(&tmp)?;
         tmp.clone()
     };
-    let policy = crate::checkpoint::load(&dir, &Device::Cpu)?;
-    let cache = encoder_for(&policy.meta, encoder_dir)?;
-    let meta = policy.meta.clone();
-    let model = Model::new(policy, cache, DEFAULT_PERIOD_S)?.with_workers(workers);
+    let members = crate::checkpoint::load_members(&dir, &Device::Cpu)?;
+    let cache = encoder_for(&members[0].meta, encoder_dir)?;
+    let meta = members[0].meta.clone();
+    let model = Model::ensemble(&dir, members, cache, DEFAULT_PERIOD_S)?.with_workers(workers);
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map_err(|e| ServeError::Setup(format!("no free loopback port: {e}")))?

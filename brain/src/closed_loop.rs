@@ -159,6 +159,8 @@ pub struct ModelInfo {
     pub dir: PathBuf,
     /// Its metadata.
     pub meta: CheckpointMeta,
+    /// Models averaged (an ensemble's members; 1 for one checkpoint).
+    pub members: usize,
 }
 
 /// Reads every checkpoint's metadata and labels it by its encoder (the folder name is added
@@ -178,6 +180,7 @@ pub fn resolve_models(dirs: &[PathBuf]) -> Result<Vec<ModelInfo>, BrainError> {
             label: encoder_label(&meta.encoder.name),
             dir: dir.clone(),
             meta,
+            members: checkpoint::member_dirs(dir)?.len(),
         });
     }
     let labels: Vec<String> = out.iter().map(|m| m.label.clone()).collect();
@@ -230,8 +233,10 @@ pub struct ModelReport {
     pub model: PathBuf,
     /// Encoder identity name.
     pub encoder: String,
-    /// Optimiser steps of the checkpoint.
+    /// Optimiser steps of the checkpoint (an ensemble's first member's).
     pub step: u64,
+    /// Models averaged (`train --members`).
+    pub members: usize,
     /// Instructions the model saw in training.
     pub trained_instructions: Vec<String>,
     /// Trial MCAPs scored.
@@ -558,6 +563,7 @@ pub fn run(cfg: &EvalConfig, stop: &AtomicBool) -> Result<Report, BrainError> {
             model: model.dir.clone(),
             encoder: model.meta.encoder.name.clone(),
             step: model.meta.step,
+            members: model.members,
             trained_instructions: model.meta.instructions.clone(),
             run_files: records.iter().map(|r| r.path.clone()).collect(),
             runs_skipped,
@@ -719,8 +725,13 @@ fn run_model(
     wait_ready(&mut serve, &rx, stop)?;
     drop(rx);
     ui.line(&format!(
-        "{label}: serving {} on {endpoint}; running {} × {} trial(s){}",
+        "{label}: serving {}{} on {endpoint}; running {} × {} trial(s){}",
         model.dir.display(),
+        if model.members > 1 {
+            format!(" (the mean of {} members)", model.members)
+        } else {
+            String::new()
+        },
         instructions.len(),
         cfg.trials,
         if cfg.sequential {

@@ -228,7 +228,8 @@ enum Command {
     /// Serve a policy over Zenoh: observations in from `bilat/<robot>/observation`, one batched
     /// forward pass over the robots waiting, action chunks out on `bilat/<robot>/action_chunk`.
     Serve {
-        /// Checkpoint folder.
+        /// Checkpoint folder, or an ensemble's (`train --members`: the members' chunks are
+        /// averaged).
         #[arg(long)]
         model: PathBuf,
         /// Robots served: ids or globs (`cell-*`), comma-separated; `*` = all.
@@ -255,7 +256,8 @@ enum Command {
     /// Round trip and throughput of `serve` on loopback: N simulated robots (each its own Zenoh
     /// session) publishing observations at 100 Hz against one in-process server.
     BenchServe {
-        /// Checkpoint folder (default: a randomly initialised cpu-config model at the demo's shapes).
+        /// Checkpoint or ensemble folder (default: a randomly initialised cpu-config model at
+        /// the demo's shapes).
         #[arg(long)]
         model: Option<PathBuf>,
         /// Robot counts, one round each.
@@ -270,7 +272,7 @@ enum Command {
     },
     /// Validation L1 (z = 0) of a checkpoint on recordings it has not seen.
     EvalOffline {
-        /// Checkpoint folder.
+        /// Checkpoint folder, or an ensemble's (each member is scored).
         #[arg(long)]
         model: PathBuf,
         /// Recordings.
