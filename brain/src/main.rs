@@ -343,13 +343,13 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Keeps freed memory mapped instead of handing it back to the kernel after mimalloc's default
-/// 10 ms (`MIMALLOC_PURGE_DELAY`, when the user sets it, wins). A training step or a batched
-/// pass frees its activations and allocates the same sizes again at once; purged, every pass
-/// page-faults them in again and the kernel zeroes each page (`clear_page_erms`, 27 % of a
-/// `paper`-config bench run in `perf`). Measured, `bilat-brain bench --paper`, batch 8: a
-/// training step 17.8 → 14.0 s, inference 4.5 → 3.5 s; the `cpu` config within the noise
-/// (sessions 11 and 14). The process keeps its peak memory, which a training or serving loop
-/// needs again on its next pass anyway.
+/// delay (1 s in mimalloc 3; `MIMALLOC_PURGE_DELAY`, when the user sets it, wins). A training
+/// step or a batched pass frees its activations and allocates the same sizes again at once;
+/// purged, every pass page-faults them in again and the kernel zeroes each page
+/// (`clear_page_erms`, 27 % of a `paper`-config bench run in `perf`). Measured, `bilat-brain
+/// bench --paper`, batch 8: a training step 17.8 → 13.5 s, inference 4.5 → 3.6 s; the `cpu`
+/// config within the noise (sessions 11 and 14). The process keeps its peak memory, which a
+/// training or serving loop needs again on its next pass anyway.
 #[allow(unsafe_code)] // the one call into mimalloc's C API
 fn keep_freed_memory() {
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
