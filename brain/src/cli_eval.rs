@@ -98,8 +98,9 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = DEMO_TRAIN_STEPS)]
     train_steps: u64,
     /// Training seeds per model, averaged when served (`bilat-brain train --members`): each
-    /// one costs a training. In lockstep trials on the demo's data, one seed picked 0–2 cups
-    /// of 10, the mean of four 6/10 (ARCHITECTURE.md, "Policy status").
+    /// one costs a training. In lockstep trials on the demo's data, single trainings picked
+    /// 0–4 cups of 10 (mean 1.3), ensembles of two 2–5, one of four 6 (ARCHITECTURE.md,
+    /// "Policy status").
     #[arg(long, default_value_t = DEMO_MEMBERS, value_parser = clap::value_parser!(u16).range(1..=64))]
     members: u16,
     /// Extra argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta --train-arg=1.
