@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context as _;
 use bilat_brain::closed_loop::{self, EvalConfig};
-use bilat_brain::demo::{self, DEMO_MEMBERS, DEMO_TRAIN_STEPS, DemoConfig};
+use bilat_brain::demo::{self, DEMO_TRAIN_STEPS, DemoConfig};
 use bilat_brain::text::EncoderKind;
 
 /// `bilat-brain evaluate`.
@@ -100,9 +100,10 @@ pub struct DemoArgs {
     /// Training seeds per model, averaged when served (`bilat-brain train --members`): each
     /// one costs a training. In lockstep trials on the demo's data, single trainings picked
     /// 0–4 cups of 10 (mean 1.3), ensembles of two 2–5, one of four 6 (ARCHITECTURE.md,
-    /// "Policy status").
-    #[arg(long, default_value_t = DEMO_MEMBERS, value_parser = clap::value_parser!(u16).range(1..=64))]
-    members: u16,
+    /// "Policy status"). Default 2 for the cup, 1 for the sponge (its model costs twice as
+    /// much per pass; two would not keep real time on 2 cores).
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=64))]
+    members: Option<u16>,
     /// Extra argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta --train-arg=1.
     #[arg(long, allow_hyphen_values = true)]
     train_arg: Vec<String>,
@@ -187,7 +188,7 @@ pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
         demos: a.demos,
         demo_seed: a.demo_seed,
         train_steps: a.train_steps,
-        members: a.members,
+        members: a.members.unwrap_or_else(|| a.task.default_members()),
         train_args: a.train_arg,
         encoders: a.encoders,
         trials: a.trials,

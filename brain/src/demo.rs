@@ -30,8 +30,8 @@ use crate::text::{self, EncoderKind};
 
 /// Training steps of every demo model (`--train-steps` overrides).
 pub const DEMO_TRAIN_STEPS: u64 = 3000;
-/// Training seeds averaged per demo model (`train --members`; `--members` overrides): two
-/// keep the demo within its 30 minutes (training takes twice as long as one model's).
+/// Training seeds averaged per cup model (`train --members`; `--members` overrides): two keep
+/// the demo within its 30 minutes (training takes twice as long as one model's).
 pub const DEMO_MEMBERS: u16 = 2;
 /// Demonstrations per instruction.
 pub const DEMO_EPISODES: usize = 3;
@@ -79,6 +79,17 @@ impl DemoTask {
         }
     }
 
+    /// Training seeds averaged per model by default: [`DEMO_MEMBERS`] for the cup; one for
+    /// the sponge, whose 84-dim, 4-camera model costs twice the cup's per pass — with two
+    /// members its real-time trials started 47–51 % of their control ticks late on 2 cores
+    /// (session 17; one member: 6–11 %).
+    pub fn default_members(self) -> u16 {
+        match self {
+            DemoTask::CupStacking => DEMO_MEMBERS,
+            DemoTask::SpongeTwisting => 1,
+        }
+    }
+
     /// The demo's default output folder.
     pub fn default_out(self) -> &'static str {
         match self {
@@ -109,7 +120,8 @@ pub struct DemoConfig {
     pub demo_seed: u64,
     /// Training steps per model. Default [`DEMO_TRAIN_STEPS`].
     pub train_steps: u64,
-    /// Ensemble members per model (`train --members`). Default [`DEMO_MEMBERS`].
+    /// Ensemble members per model (`train --members`). Default
+    /// [`DemoTask::default_members`].
     pub members: u16,
     /// Extra arguments for every `bilat-brain train` (e.g. `--beta 1`).
     pub train_args: Vec<String>,
@@ -137,7 +149,7 @@ impl Default for DemoConfig {
             demos: DEMO_EPISODES,
             demo_seed: 0,
             train_steps: DEMO_TRAIN_STEPS,
-            members: DEMO_MEMBERS,
+            members: DemoTask::default().default_members(),
             train_args: Vec::new(),
             encoders: Vec::new(),
             trials: 5,
