@@ -215,7 +215,7 @@ pub fn write_ensemble(dir: &Path, members: &[PathBuf]) -> Result<(), BrainError>
 }
 
 /// Which part of two members' metadata differs, if any (weights and training progress may).
-fn member_difference(a: &CheckpointMeta, b: &CheckpointMeta) -> Option<&'static str> {
+pub(crate) fn member_difference(a: &CheckpointMeta, b: &CheckpointMeta) -> Option<&'static str> {
     [
         (a.act != b.act, "model configuration"),
         (a.norm != b.norm, "normalisation (trained on other data?)"),

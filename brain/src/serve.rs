@@ -429,9 +429,9 @@ impl Model {
             return Err(BrainError::Checkpoint("an ensemble without members".into()));
         };
         for m in &members[1..] {
-            if m.meta.act != policy.meta.act || m.meta.norm != policy.meta.norm {
+            if let Some(what) = checkpoint::member_difference(&policy.meta, &m.meta) {
                 return Err(BrainError::Checkpoint(format!(
-                    "ensemble member {} is not configured and normalised like {}",
+                    "ensemble member {} differs from {} in its {what}",
                     m.dir.display(),
                     policy.dir.display()
                 )));
@@ -1210,6 +1210,11 @@ mod tests {
             .unwrap()
     }
 
+    /// The chunk `m` answers `p` with, alone in its pass.
+    fn chunk_for(m: &mut Model, p: &Prepared) -> ActionChunk {
+        m.infer(std::slice::from_ref(p)).unwrap().chunks.remove(0).1
+    }
+
     fn max_diff(a: &ActionChunk, b: &ActionChunk) -> f64 {
         a.angle
             .iter()
@@ -1237,24 +1242,9 @@ mod tests {
         assert_eq!(ens.members(), 2);
         let (mut ma, mut mb) = (model(&a), model(&b));
         let input = prepared(&ens, "cell-1", 3, "softly grasp the cup");
-        let mean = ens
-            .infer(std::slice::from_ref(&input))
-            .unwrap()
-            .chunks
-            .remove(0)
-            .1;
-        let ca = ma
-            .infer(std::slice::from_ref(&input))
-            .unwrap()
-            .chunks
-            .remove(0)
-            .1;
-        let cb = mb
-            .infer(std::slice::from_ref(&input))
-            .unwrap()
-            .chunks
-            .remove(0)
-            .1;
+        let mean = chunk_for(&mut ens, &input);
+        let ca = chunk_for(&mut ma, &input);
+        let cb = chunk_for(&mut mb, &input);
         assert!(
             max_diff(&ca, &cb) > 1e-3,
             "the members must differ for this test"
@@ -1428,12 +1418,7 @@ mod tests {
         let mut m = model(&dir);
         assert_eq!(m.encoder().dim, 0);
         let p = prepared(&m, "cell-1", 1, "ignored by Bi-ACT");
-        let chunk = m
-            .infer(std::slice::from_ref(&p))
-            .unwrap()
-            .chunks
-            .remove(0)
-            .1;
+        let chunk = chunk_for(&mut m, &p);
         // The raw (normalised) prediction, denormalised by hand.
         let meta = m.meta().clone();
         let d = meta.act.state_dim;
