@@ -8,6 +8,7 @@ use candle_nn::VarBuilder;
 
 use super::config::Backbone;
 use super::layers::GroupNorm;
+use super::matmul::matmul;
 use super::ops::im2col;
 
 /// Batch-norm epsilon (torchvision's default).
@@ -65,7 +66,7 @@ impl Conv {
         let ho = (h + 2 * self.padding - k) / self.stride + 1;
         let wo = (w + 2 * self.padding - k) / self.stride + 1;
         let cols = im2col(x, k, self.stride, self.padding)?;
-        let y = self.weight.reshape((cout, cin * k * k))?.matmul(&cols)?;
+        let y = matmul(&self.weight.reshape((cout, cin * k * k))?, &cols)?;
         y.reshape((cout, n, ho, wo))
     }
 }

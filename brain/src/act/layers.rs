@@ -8,6 +8,7 @@
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
 #![allow(clippy::needless_pass_by_value)]
 
+use super::matmul::matmul;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
@@ -50,7 +51,7 @@ impl Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let n = x.elem_count() / in_dim.max(1);
-        let y = x.reshape((n, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = matmul(&x.reshape((n, in_dim))?, &self.weight.t()?)?;
         let y = add_rows(&y, &self.bias)?;
         let mut out = dims.to_vec();
         if let Some(last) = out.last_mut() {
@@ -180,13 +181,13 @@ impl Attention {
             let kh = k.narrow(2, h * dh, dh)?;
             let vh = v.narrow(2, h * dh, dh)?;
             // (B, Sq, Sk)
-            let mut scores = (qh.matmul(&kh.t()?)? * scale)?;
+            let mut scores = (matmul(&qh, &kh.t()?)? * scale)?;
             if let Some(m) = &mask {
                 scores = scores.broadcast_add(m)?;
             }
             let attn = super::ops::softmax_last_dim(&scores)?;
             let attn = dropout(&attn, self.dropout, train)?;
-            heads.push(attn.matmul(&vh)?);
+            heads.push(matmul(&attn, &vh)?);
         }
         // (B, Sq, D)
         let y = if heads.len() == 1 {

@@ -30,6 +30,7 @@
 mod backbone;
 mod config;
 mod layers;
+mod matmul;
 mod model;
 mod ops;
 mod parallel;

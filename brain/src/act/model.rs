@@ -296,27 +296,12 @@ impl Act {
         Ok((out.narrow(1, 0, z)?, out.narrow(1, z, z)?))
     }
 
-    /// The image tokens before positions: backbone and projection of `(N, 3, H, W)` camera
-    /// images (a model's `(B, C, ..)` images flattened, in that order) → `(N, D, h, w)`.
-    /// Images are independent, so any split of the `N` gives the same tokens.
-    pub(super) fn image_features(&self, images: &Tensor) -> candle_core::Result<Tensor> {
-        let v = self
-            .vision
-            .as_ref()
-            .ok_or_else(|| candle_core::Error::Msg("a state-only policy has no images".into()))?;
-        v.img_proj.forward(&v.backbone.forward(images)?)
-    }
-
     /// Encoder + decoder from a latent `z` `(B, Z)` → actions `(B, K, A)`.
-    ///
-    /// `features` are the images' [`Act::image_features`] when the caller computed them
-    /// already (in parts, on several threads); `None` computes them here.
     fn decode(
         &self,
         z: &Tensor,
         state: &Tensor,
         images: &Tensor,
-        features: Option<&Tensor>,
         language: Option<&Tensor>,
         train: bool,
     ) -> candle_core::Result<Tensor> {
@@ -334,14 +319,13 @@ impl Act {
         tokens.extend(language_token.clone());
         let mut positions = vec![self.pos_1d.clone()];
         if let Some(v) = &self.vision {
-            // (B·C, D, h, w)
-            let computed;
-            let feat = if let Some(f) = features {
-                f
-            } else {
-                computed = self.image_features(&images.reshape((b * cams, 3, h, w))?)?;
-                &computed
-            };
+            // (B·C, D, h, w): the backbone and projection of the flattened camera images.
+            let feat = v.img_proj.forward(&v.backbone.forward(&images.reshape((
+                b * cams,
+                3,
+                h,
+                w,
+            ))?)?)?;
             let (_, _, fh, fw) = feat.dims4()?;
             // (B, C·h·w, D)
             tokens.push(
@@ -436,7 +420,6 @@ impl Act {
             &z,
             &batch.state,
             &batch.images,
-            None,
             batch.language.as_ref(),
             train,
         )?;
@@ -466,21 +449,9 @@ impl Act {
         images: &Tensor,
         language: Option<&Tensor>,
     ) -> Result<Tensor, BrainError> {
-        self.predict_with_features(state, images, None, language)
-    }
-
-    /// [`Act::predict`] with the image tokens already computed (`features`, as
-    /// [`Act::image_features`] gives them for the flattened images), or `None`.
-    pub(super) fn predict_with_features(
-        &self,
-        state: &Tensor,
-        images: &Tensor,
-        features: Option<&Tensor>,
-        language: Option<&Tensor>,
-    ) -> Result<Tensor, BrainError> {
         let b = self.check_obs(state, images, language)?;
         let z = Tensor::zeros((b, self.cfg.latent), DType::F32, state.device())?;
-        Ok(self.decode(&z, state, images, features, language, false)?)
+        Ok(self.decode(&z, state, images, language, false)?)
     }
 }
 

@@ -723,13 +723,7 @@ mod tests {
 
     use super::*;
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.max_all())
-            .and_then(|d| d.to_scalar::<f32>())
-            .expect("difference")
-    }
+    use crate::act::tests::max_abs_diff as max_diff;
 
     /// im2col against the primitive composition: padding, strided windows, stacking; and
     /// its gradient against that composition's gradient, on odd and even sides.

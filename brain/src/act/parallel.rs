@@ -19,6 +19,7 @@ use candle_core::Var;
 use candle_core::backprop::GradStore;
 use rayon::prelude::*;
 
+use super::matmul::with_product_threads;
 use super::model::{Act, Batch, LossScale, unpadded_elements};
 use crate::BrainError;
 
@@ -107,19 +108,22 @@ pub struct PartsLoss {
     pub kl: f32,
 }
 
-/// The smallest camera image (pixels) whose backbone pass is worth splitting over threads
-/// at a batch smaller than the worker count. Measured (session 14, batch 1, 2 workers,
-/// interleaved in one process): the `cpu` config's 64×64 images 5–7 % slower split (waking
-/// the workers and joining the parts cost more than half of a ~1 ms backbone pass saves);
-/// the `paper` config's 240×320 ResNet-18 563 → 409 ms.
+/// The smallest camera image (pixels) for which a batch smaller than the worker count (one
+/// robot) runs its pass with every matrix product split over the workers
+/// ([`with_product_threads`]). Measured at batch 1 on 2 workers, interleaved in one process:
+/// the `paper` config's 240×320 images (session 18, ten passes each) 370 ms median with the
+/// products split, against 395–438 ms with the camera images split over the workers and the
+/// transformer on one thread (the scheme before, session 14) and 535 ms on one thread; the
+/// `cpu` config's 64×64 images were slower split either way (products: 6.6–7.6 against
+/// 5.4–5.6 ms; images: 5–7 %, session 14), its products too small to share.
 pub const SPLIT_MIN_PIXELS: usize = 128 * 128;
 
 impl Act {
     /// [`Act::predict`] with the work split over up to `workers` threads; the same result
     /// (inference has no randomness). A batch of at least `workers` samples is split by
-    /// sample; a smaller one (a single robot) with images of at least [`SPLIT_MIN_PIXELS`] has
-    /// its camera images split instead — the backbone runs on the images in parts, the
-    /// transformer on the calling thread — so that batch 1 uses more than one core too.
+    /// sample; a smaller one (a single robot) with images of at least [`SPLIT_MIN_PIXELS`]
+    /// runs as one pass whose matrix products are each split over the workers, so that
+    /// batch 1 uses more than one core too.
     pub fn predict_parallel(
         &self,
         state: &Tensor,
@@ -131,17 +135,12 @@ impl Act {
         let ranges = split(b, workers);
         if ranges.len() <= 1 || b < workers {
             let c = self.config();
-            let image_parts = split(b * c.cameras, workers);
-            if image_parts.len() <= 1 || c.image_height * c.image_width < SPLIT_MIN_PIXELS {
+            if workers <= 1 || c.image_height * c.image_width < SPLIT_MIN_PIXELS {
                 return self.predict(state, images, language);
             }
-            self.check_obs(state, images, language)?;
-            let flat = images.reshape((b * c.cameras, 3, c.image_height, c.image_width))?;
-            let features = run_parts(&image_parts, |start, len| {
-                Ok(self.image_features(&flat.narrow(0, start, len)?)?)
-            })?;
-            let features = Tensor::cat(&features, 0)?;
-            return self.predict_with_features(state, images, Some(&features), language);
+            return pool(workers)?.install(|| {
+                with_product_threads(workers, || self.predict(state, images, language))
+            });
         }
         let chunks = run_parts(&ranges, |start, len| {
             let lang = match language {

@@ -79,7 +79,9 @@ fn to_vec(t: &Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
 
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+/// The largest absolute element difference of two tensors of one shape (the act module's
+/// tests share it).
+pub(super) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
     (a - b)
         .unwrap()
         .abs()
@@ -760,9 +762,8 @@ fn parallel_predict_equals_one_pass() {
     assert_eq!(one.dims(), three.dims());
     let diff = max_abs_diff(&one, &three);
     assert!(diff < 1e-5, "max difference {diff}");
-    // Fewer samples than workers, images large enough: the camera images are split instead
-    // (batch 1's two images one per worker; batch 2's four over four workers), still the
-    // single pass.
+    // Fewer samples than workers, images large enough: one pass with its matrix products
+    // split over the workers (batch 1 on two, batch 2 on four), still the single pass.
     let mut cfg = tiny(8);
     (cfg.image_height, cfg.image_width) = (128, 128);
     assert!(cfg.image_height * cfg.image_width >= crate::act::parallel::SPLIT_MIN_PIXELS);
