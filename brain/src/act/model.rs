@@ -226,7 +226,7 @@ impl Act {
         &self.cfg
     }
 
-    pub(super) fn check_obs(
+    fn check_obs(
         &self,
         state: &Tensor,
         images: &Tensor,
@@ -320,12 +320,8 @@ impl Act {
         let mut positions = vec![self.pos_1d.clone()];
         if let Some(v) = &self.vision {
             // (B·C, D, h, w): the backbone and projection of the flattened camera images.
-            let feat = v.img_proj.forward(&v.backbone.forward(&images.reshape((
-                b * cams,
-                3,
-                h,
-                w,
-            ))?)?)?;
+            let flat = images.reshape((b * cams, 3, h, w))?;
+            let feat = v.img_proj.forward(&v.backbone.forward(&flat)?)?;
             let (_, _, fh, fw) = feat.dims4()?;
             // (B, C·h·w, D)
             tokens.push(
