@@ -445,6 +445,33 @@ impl Sample {
         }
     }
 
+    /// Translates each camera's image by `shifts[c] = (dx, dy)` pixels (content moves right and
+    /// down for positive values), repeating the edge pixels into the uncovered border: the
+    /// random-shift augmentation of DrQ (pad by replication, crop back to size). `images` is
+    /// `cameras × 3 × h × w`; the state and targets are untouched.
+    pub fn shift_images(&mut self, h: usize, w: usize, shifts: &[(i32, i32)]) {
+        let plane = h * w;
+        let mut src = vec![0.0f32; plane];
+        let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+        for (c, &(dx, dy)) in shifts.iter().enumerate() {
+            if (dx, dy) == (0, 0) {
+                continue;
+            }
+            for ch in 0..3 {
+                let at = (c * 3 + ch) * plane;
+                let img = &mut self.images[at..at + plane];
+                src.copy_from_slice(img);
+                for y in 0..h {
+                    let sy = clamp(y as i64 - i64::from(dy), h);
+                    for x in 0..w {
+                        let sx = clamp(x as i64 - i64::from(dx), w);
+                        img[y * w + x] = src[sy * w + sx];
+                    }
+                }
+            }
+        }
+    }
+
     /// Adds observation noise `noise` (normalised units) to state dimensions `first..`, the
     /// targets unchanged: the policy sees a noisy reading of where it is. The recent motion,
     /// if any, is measured from the noisy reading too.
@@ -1069,6 +1096,53 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
         std::fs::create_dir_all(&d).expect("dir");
         d
+    }
+
+    /// The random-shift augmentation moves each camera's content by its own offset, repeats
+    /// the edge into the uncovered border, and leaves the state and targets alone.
+    #[test]
+    fn image_shift_translates_each_camera_and_repeats_the_edge() {
+        let (h, w) = (3, 4);
+        let plane = h * w;
+        // Two cameras; pixel value = camera·1000 + channel·100 + y·10 + x.
+        let images: Vec<f32> = (0..2 * 3 * plane)
+            .map(|i| {
+                let (c, ch, p) = (i / (3 * plane), (i / plane) % 3, i % plane);
+                (c * 1000 + ch * 100 + (p / w) * 10 + p % w) as f32
+            })
+            .collect();
+        let mut s = Sample {
+            state: vec![0.5; 2],
+            motion: false,
+            state_raw: vec![0.5; 2],
+            images: images.clone(),
+            instruction: 0,
+            actions: vec![0.25; 2],
+            action_pad: vec![0.0],
+        };
+        let px = |s: &Sample, c: usize, ch: usize, y: usize, x: usize| {
+            s.images[(c * 3 + ch) * plane + y * w + x]
+        };
+        // Camera 0 right by 1 and up by 1; camera 1 not at all.
+        s.shift_images(h, w, &[(1, -1), (0, 0)]);
+        for ch in 0..3 {
+            let base = (ch * 100) as f32;
+            // (y, x) shows the source pixel (y + 1, x − 1), clamped to the image.
+            assert_eq!(px(&s, 0, ch, 0, 0), base + 10.0);
+            assert_eq!(px(&s, 0, ch, 0, 1), base + 10.0);
+            assert_eq!(px(&s, 0, ch, 0, 3), base + 12.0);
+            assert_eq!(px(&s, 0, ch, 1, 2), base + 21.0);
+            assert_eq!(
+                px(&s, 0, ch, 2, 3),
+                base + 22.0,
+                "bottom row repeats the last one"
+            );
+        }
+        assert_eq!(&s.images[3 * plane..], &images[3 * plane..]);
+        assert_eq!(
+            (s.state.clone(), s.actions.clone()),
+            (vec![0.5; 2], vec![0.25; 2])
+        );
     }
 
     #[test]

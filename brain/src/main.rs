@@ -175,6 +175,10 @@ enum Command {
         /// comes from the instruction rather than from reading itself back (0 = none)
         #[arg(long, default_value_t = 0.0, value_name = "NM")]
         gripper_torque_noise: f32,
+        /// Random-shift image augmentation in training: every camera image translated by up
+        /// to N pixels in x and y, the border filled from the edge (0 = none)
+        #[arg(long, default_value_t = 0, value_name = "N")]
+        image_shift: u32,
         /// Learning-rate schedule over --steps: `cosine` warms up, then decays to zero at the
         /// last step (removes the drift that a constant rate's noisy last steps leave)
         #[arg(long, value_enum, default_value_t = LrSchedule::default())]
@@ -418,6 +422,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             angle_noise,
             gripper_angle_noise,
             gripper_torque_noise,
+            image_shift,
             lr_schedule,
         } => {
             let mut act = match config {
@@ -539,6 +544,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     angle_noise_rad: angle_noise,
                     gripper_angle_noise_rad: gripper_angle_noise,
                     gripper_torque_noise_nm: gripper_torque_noise,
+                    image_shift_px: image_shift,
                     lr_schedule,
                     workers,
                     ..TrainConfig::default()

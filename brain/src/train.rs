@@ -77,6 +77,12 @@ pub struct TrainConfig {
     /// decay); with a reading this noisy the best prediction shrinks towards the instruction's
     /// own force level, which is then where the closed loop settles. 0 = none.
     pub gripper_torque_noise_nm: f32,
+    /// Random-shift image augmentation: each training image is translated by up to this many
+    /// pixels in x and y (uniform, per camera and sample), the uncovered border filled by
+    /// repeating the edge ([`Sample::shift_images`]), so the policy cannot key on exact pixel
+    /// positions of three cup layouts. Validation and serving see the images as recorded.
+    /// 0 = none.
+    pub image_shift_px: u32,
     /// How the learning rate changes over the `steps` of a training run.
     pub lr_schedule: LrSchedule,
     /// Data-parallel workers: each batch is split into this many parts, each forward and
@@ -101,6 +107,7 @@ impl Default for TrainConfig {
             angle_noise_rad: 0.0,
             gripper_angle_noise_rad: 0.0,
             gripper_torque_noise_nm: 0.0,
+            image_shift_px: 0,
             lr_schedule: LrSchedule::default(),
             workers: 1,
         }
@@ -190,6 +197,21 @@ fn add_training_noise(
             s.add_observed_noise(i, &[e / norm.state_std[i]]);
         }
     }
+}
+
+/// Shifts every camera image of `s` by a uniform random (dx, dy) in ±`max_px` pixels
+/// ([`TrainConfig::image_shift_px`]); images are `h × w`.
+fn add_image_shift(s: &mut Sample, h: usize, w: usize, max_px: u32, rng: &mut ChaCha8Rng) {
+    use rand::Rng;
+    if max_px == 0 || s.images.is_empty() {
+        return;
+    }
+    let m = max_px as i32;
+    let cameras = s.images.len() / (3 * h * w);
+    let shifts: Vec<(i32, i32)> = (0..cameras)
+        .map(|_| (rng.random_range(-m..=m), rng.random_range(-m..=m)))
+        .collect();
+    s.shift_images(h, w, &shifts);
 }
 
 /// What one step or evaluation reports to the caller (progress bars, logs).
@@ -524,6 +546,13 @@ pub fn train(
     let mut step = start;
     let mut interrupted = false;
     let grippers = ds.spec.gripper_indices();
+    let (image_h, image_w) = ds.image_size();
+    if cfg.image_shift_px as usize * 4 >= image_h.min(image_w) && ds.cameras() > 0 {
+        return Err(BrainError::Config(format!(
+            "image shift {} px is too large for {image_h}×{image_w} images (keep it under a quarter of the smaller side)",
+            cfg.image_shift_px
+        )));
+    }
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             interrupted = true;
@@ -548,6 +577,7 @@ pub fn train(
         }
         for s in &mut samples {
             add_training_noise(s, cfg, &ds.norm, ds.spec.dof(), &grippers, &mut rng);
+            add_image_shift(s, image_h, image_w, cfg.image_shift_px, &mut rng);
         }
         let batch = make_batch(ds, &samples, cache, &device)?;
         let stream = crate::act::rng::mix(cfg.seed, step);
