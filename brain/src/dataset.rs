@@ -741,6 +741,44 @@ impl Dataset {
         out
     }
 
+    /// Indices (into [`Dataset::sample`] of a split) of the *motion onsets*: samples whose
+    /// follower arm is at rest (every non-gripper joint slower than `rest_rad_s`) while the
+    /// leader's chunk moves some arm joint by more than `move_rad` between its first and last
+    /// step — the ends of the pauses (before the reach, with the cup gripped before the lift,
+    /// above the base cups before the retreat). At rest the state does not say how long a
+    /// pause has lasted, so these few samples are outnumbered by the pause's "stay" samples
+    /// with the same observation, and a policy trained uniformly never leaves the pause.
+    pub fn motion_onsets(&self, val: bool, rest_rad_s: f32, move_rad: f32) -> Vec<usize> {
+        let d = self.state_dim();
+        let dof = self.spec.dof();
+        let grippers = self.spec.gripper_indices();
+        let arm: Vec<usize> = (0..dof).filter(|j| !grippers.contains(j)).collect();
+        let chunk = self.config.chunk;
+        let mut out = Vec::new();
+        let mut base = 0;
+        for seq in self.split(val) {
+            let e = &self.episodes[seq.episode];
+            let r = e.ticks_per_frame;
+            let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
+            for t in 0..seq.len {
+                let last = (t + chunk - 1).min(seq.len - 1);
+                let (a, b) = (tick(t) * d, tick(last) * d);
+                let at_rest = arm
+                    .iter()
+                    .all(|&j| e.follower[a + dof + j].abs() < rest_rad_s);
+                if at_rest
+                    && arm
+                        .iter()
+                        .any(|&j| (e.leader[b + j] - e.leader[a + j]).abs() > move_rad)
+                {
+                    out.push(base + t);
+                }
+            }
+            base += seq.len;
+        }
+        out
+    }
+
     /// The sample at step `t` of a sequence.
     pub fn sample_at(&self, seq: &Sequence, t: usize) -> Sample {
         let e = &self.episodes[seq.episode];
@@ -1096,6 +1134,53 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
         std::fs::create_dir_all(&d).expect("dir");
         d
+    }
+
+    /// Motion onsets are the samples with the follower arm at rest and the demonstration's
+    /// arm about to move within the chunk; a moving follower, a static chunk and the gripper
+    /// do not count.
+    #[test]
+    fn motion_onsets_are_the_ends_of_pauses() {
+        let d = dir("onsets");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            ..DatasetConfig::default()
+        };
+        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        assert_eq!(ds.train.len(), 1, "one sequence without DABI");
+        let dof = ds.spec.dof();
+        let sd = ds.state_dim();
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // Joint 2 (index 1): the leader moves over ticks 0–50, pauses until 200, moves again;
+        // the follower moves (velocity 0.5) until tick 60 and from 200. The gripper (index 4)
+        // moves all the time and must not count.
+        for k in 0..e.ticks() {
+            let lead = if k < 50 {
+                0.1 + 0.01 * k as f32
+            } else if k <= 200 {
+                0.6
+            } else {
+                0.6 + 0.01 * (k - 200) as f32
+            };
+            e.leader[k * sd] = 0.0; // the helper's joint 1 moves every tick
+            e.leader[k * sd + 1] = lead;
+            e.leader[k * sd + 4] = 0.01 * k as f32;
+            let v = if (60..200).contains(&k) { 0.0 } else { 0.5 };
+            for j in 0..dof {
+                e.follower[k * sd + dof + j] = if j == 4 { 1.0 } else { v };
+            }
+        }
+        // Frame t starts at tick 10 t; its chunk ends at frame t + 3.
+        assert_eq!(ds.motion_onsets(false, 0.05, 0.02), vec![18, 19]);
+        // With every sample counted at rest, every chunk that moves the arm is an onset
+        // (the last frame's chunk is a single step and does not move).
+        let all: Vec<usize> = (0..5).chain(18..29).collect();
+        assert_eq!(ds.motion_onsets(false, 1.0, 0.02), all);
+        assert!(ds.motion_onsets(false, 0.05, 1.0).is_empty());
+        std::fs::remove_dir_all(&d).ok();
     }
 
     /// The random-shift augmentation moves each camera's content by its own offset, repeats

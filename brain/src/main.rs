@@ -129,6 +129,11 @@ enum Command {
         /// ends: the moments the instruction decides); the rest is drawn uniformly. 0 = uniform.
         #[arg(long, default_value_t = 0.5)]
         transition_fraction: f64,
+        /// Share of each batch drawn from motion onsets (the arm at rest, the demonstration
+        /// about to move it: the ends of pauses, which a policy otherwise never leaves), on
+        /// top of the grip transitions. 0 = none
+        #[arg(long, default_value_t = 0.0)]
+        onset_fraction: f64,
         /// Override the batch size of the config.
         #[arg(long)]
         batch: Option<usize>,
@@ -406,6 +411,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             backbone_weights,
             beta,
             transition_fraction,
+            onset_fraction,
             batch,
             lr,
             chunk,
@@ -539,6 +545,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     resume,
                     backbone_weights: backbone_weights.clone(),
                     transition_fraction,
+                    onset_fraction,
                     velocity_noise,
                     torque_noise,
                     angle_noise_rad: angle_noise,
@@ -580,6 +587,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                             last_val = format!(" val {val_l1:.4}");
                             if bar.is_hidden() {
                                 println!("step {step}: validation L1 {val_l1:.4}");
+                            }
+                        }
+                        Event::Oversampled {
+                            transitions,
+                            onsets,
+                            per_batch,
+                        } => {
+                            let line = format!(
+                                "oversampled per batch of {}: {} of {transitions} grip transitions, {} of {onsets} motion onsets",
+                                act.batch, per_batch.0, per_batch.1
+                            );
+                            if bar.is_hidden() {
+                                println!("{line}");
+                            } else {
+                                bar.println(line);
                             }
                         }
                         Event::Saved { .. } => {}

@@ -49,6 +49,13 @@ pub struct TrainConfig {
     /// (0.0126 / 0.0126 N·m), at 0.5 it separated (0.0134 / 0.0349), with end-of-chunk angle
     /// errors 0.009–0.033 rad instead of 0.013–0.040.
     pub transition_fraction: f64,
+    /// Share of each batch drawn from the motion onsets ([`Dataset::motion_onsets`]: the
+    /// follower arm at rest, the chunk moving it by more than [`ONSET_MOVE_RAD`]), on top of
+    /// the grip transitions; 0 = none. The end of a pause is otherwise a few samples among
+    /// many identical-looking "stay" ones (measured on a training demonstration: observations
+    /// 0.1–0.5 s before the lift predicted no lift at all, the first one after the arm began
+    /// to move predicted it fully), so in closed loop the arm holds the gripped cup forever.
+    pub onset_fraction: f64,
     /// Standard deviation (normalised units) of Gaussian noise added to the follower
     /// *velocities* of each training observation; the targets stay those of the true state.
     /// With relative actions a policy can otherwise learn "keep the current speed" (the
@@ -102,6 +109,7 @@ impl Default for TrainConfig {
             resume: false,
             backbone_weights: None,
             transition_fraction: 0.5,
+            onset_fraction: 0.0,
             velocity_noise: 0.0,
             torque_noise: 0.0,
             angle_noise_rad: 0.0,
@@ -235,6 +243,15 @@ pub enum Event {
         /// Validation L1 with z = 0.
         val_l1: f32,
     },
+    /// The oversampled sets, once before the first step.
+    Oversampled {
+        /// Training samples that are grip transitions.
+        transitions: usize,
+        /// Training samples that are motion onsets.
+        onsets: usize,
+        /// Samples per batch from each: (transitions, onsets).
+        per_batch: (usize, usize),
+    },
     /// A checkpoint was written.
     Saved {
         /// Step number.
@@ -338,6 +355,11 @@ pub fn trace(
 /// Gripper-torque change within a chunk that marks a grip transition [N·m].
 pub const TRANSITION_THRESHOLD_NM: f32 = 0.01;
 
+/// Arm-joint speed under which the follower counts as at rest for a motion onset [rad/s].
+pub const ONSET_REST_RAD_S: f32 = 0.05;
+/// Leader arm-joint travel within a chunk that makes a sample at rest a motion onset [rad].
+pub const ONSET_MOVE_RAD: f32 = 0.02;
+
 /// Builds a batch of samples as tensors.
 pub fn make_batch(
     ds: &Dataset,
@@ -440,10 +462,13 @@ pub fn train(
     stop: &Arc<AtomicBool>,
     on_event: &mut dyn FnMut(Event),
 ) -> Result<TrainReport, BrainError> {
-    if !(0.0..=1.0).contains(&cfg.transition_fraction) {
+    if !(0.0..=1.0).contains(&cfg.transition_fraction)
+        || !(0.0..=1.0).contains(&cfg.onset_fraction)
+        || cfg.transition_fraction + cfg.onset_fraction > 1.0
+    {
         return Err(BrainError::Config(format!(
-            "transition fraction {} must be between 0 and 1",
-            cfg.transition_fraction
+            "transition fraction {} and onset fraction {} must be between 0 and 1, and together at most 1",
+            cfg.transition_fraction, cfg.onset_fraction
         )));
     }
     for (name, v) in [
@@ -542,6 +567,24 @@ pub fn train(
         (cfg.transition_fraction.clamp(0.0, 1.0) * act.batch as f64).round() as usize
     };
     let mut t_cursor = 0;
+    let mut onsets = if cfg.onset_fraction > 0.0 {
+        ds.motion_onsets(false, ONSET_REST_RAD_S, ONSET_MOVE_RAD)
+    } else {
+        Vec::new()
+    };
+    onsets.shuffle(&mut rng);
+    let n_onset = if onsets.is_empty() {
+        0
+    } else {
+        (cfg.onset_fraction * act.batch as f64).round() as usize
+    };
+    let n_special = (n_transition + n_onset).min(act.batch);
+    let mut o_cursor = 0;
+    on_event(Event::Oversampled {
+        transitions: transitions.len(),
+        onsets: onsets.len(),
+        per_batch: (n_transition, n_special - n_transition),
+    });
     let t0 = Instant::now();
     let mut step = start;
     let mut interrupted = false;
@@ -567,7 +610,15 @@ pub fn train(
             samples.push(ds.sample(false, transitions[t_cursor]));
             t_cursor += 1;
         }
-        for _ in n_transition..act.batch {
+        for _ in n_transition..n_special {
+            if o_cursor == onsets.len() {
+                onsets.shuffle(&mut rng);
+                o_cursor = 0;
+            }
+            samples.push(ds.sample(false, onsets[o_cursor]));
+            o_cursor += 1;
+        }
+        for _ in n_special..act.batch {
             if cursor == order.len() {
                 order.shuffle(&mut rng);
                 cursor = 0;

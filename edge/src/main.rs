@@ -153,6 +153,11 @@ enum Command {
         /// than a chunk, or the arm holds between chunks.
         #[arg(long, default_value_t = 1)]
         query_every: u64,
+        /// Most chunks kept for blending: the newest N chunks covering now are blended, older
+        /// ones are dropped (ACT's temporal ensembling blends every chunk covering now: N ≥
+        /// the chunk length / --query-every).
+        #[arg(long, default_value_t = 32, value_name = "N")]
+        blend_chunks: usize,
         /// Run in sim time instead of real time (simulation only): no pacing to the wall
         /// clock, and at every observation the loop waits for the brain's answer, which
         /// applies from the next tick. Outcomes then do not depend on how busy the machine is
@@ -300,6 +305,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             blend,
             ensemble_m,
             query_every,
+            blend_chunks,
             lockstep,
             lockstep_latency_ms,
             wait_brain_s,
@@ -316,6 +322,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             cfg.wait_brain_s = wait_brain_s;
             cfg.query_every = query_every;
+            cfg.chunk_capacity = blend_chunks;
             cfg.lockstep = lockstep.then_some(Lockstep {
                 latency_s: lockstep_latency_ms / 1000.0,
             });

@@ -47,7 +47,7 @@ pub struct RunConfig {
     pub blend: Blend,
     /// How long to wait for a brain before a trial starts [s]. Default 60.
     pub wait_brain_s: f64,
-    /// Chunks kept for blending. Default 32.
+    /// Chunks kept for blending (the newest; `--blend-chunks`). Default 32.
     pub chunk_capacity: usize,
     /// A trial ends this long after its last stage is reached [s]. Default 0.5.
     pub settle_s: f64,
@@ -101,7 +101,9 @@ impl RunConfig {
             return Err(EdgeError::Config("--wait-brain-s must be ≥ 0".into()));
         }
         if self.chunk_capacity == 0 {
-            return Err(EdgeError::Config("chunk capacity must be ≥ 1".into()));
+            return Err(EdgeError::Config(
+                "--blend-chunks must be ≥ 1 (the chunks kept for blending)".into(),
+            ));
         }
         if let Some(l) = self.lockstep
             && !(l.latency_s.is_finite() && l.latency_s >= 0.0)
