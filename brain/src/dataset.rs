@@ -50,6 +50,7 @@ pub enum BadFiles {
 /// How samples are cut from the recordings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
+#[allow(clippy::struct_excessive_bools)] // independent options, each stored in the checkpoint
 pub struct DatasetConfig {
     /// Action chunk length [camera-rate steps]. Default 20.
     pub chunk: usize,
@@ -76,6 +77,14 @@ pub struct DatasetConfig {
     /// The time since the episode began as more state inputs ([`push_elapsed`]), so that
     /// at rest the policy can tell when the demonstrations moved on. Default off.
     pub elapsed_time: bool,
+    /// How long the follower arm has been at rest as more state inputs ([`arm_at_rest`],
+    /// [`push_rest_clock`]): at rest the state does not say how long a pause has lasted, so
+    /// a policy otherwise cannot tell a pause that has just begun from one about to end (the
+    /// arm then holds the gripped cup and never lifts). Unlike [`DatasetConfig::elapsed_time`]
+    /// it restarts at every stop, so a trial that runs late still sees its pauses end on
+    /// time. Default off.
+    #[serde(default)]
+    pub rest_clock: bool,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -119,6 +128,7 @@ impl Default for DatasetConfig {
             cameras: None,
             history_frames: 0,
             elapsed_time: false,
+            rest_clock: false,
         }
     }
 }
@@ -751,8 +761,7 @@ impl Dataset {
     pub fn motion_onsets(&self, val: bool, rest_rad_s: f32, move_rad: f32) -> Vec<usize> {
         let d = self.state_dim();
         let dof = self.spec.dof();
-        let grippers = self.spec.gripper_indices();
-        let arm: Vec<usize> = (0..dof).filter(|j| !grippers.contains(j)).collect();
+        let arm = self.spec.arm_indices();
         let chunk = self.config.chunk;
         let mut out = Vec::new();
         let mut base = 0;
@@ -801,6 +810,15 @@ impl Dataset {
         if self.config.elapsed_time {
             push_elapsed(&mut state, tick(t) as f64 * e.tick_period_s);
         }
+        if self.config.rest_clock {
+            let arm = self.spec.arm_indices();
+            let moving = (0..=tick(t))
+                .rev()
+                .take(REST_CLOCK_MAX_TICKS)
+                .find(|&k| !arm_at_rest(&e.follower[k * d..(k + 1) * d], &arm));
+            let rest_ticks = moving.map_or(tick(t), |k| tick(t) - k);
+            push_rest_clock(&mut state, rest_ticks as f64 * e.tick_period_s);
+        }
         let chunk = self.config.chunk;
         let mut actions = Vec::with_capacity(chunk * d);
         let mut action_pad = Vec::with_capacity(chunk);
@@ -831,7 +849,47 @@ impl Dataset {
 /// recent motion (`history_frames > 0`), [`ELAPSED_DIMS`] more with the elapsed time.
 pub fn input_dim(state_dim: usize, config: &DatasetConfig) -> usize {
     let motion = if config.history_frames > 0 { 2 } else { 1 };
-    motion * state_dim + if config.elapsed_time { ELAPSED_DIMS } else { 0 }
+    motion * state_dim
+        + if config.elapsed_time { ELAPSED_DIMS } else { 0 }
+        + if config.rest_clock {
+            REST_CLOCK_DIMS
+        } else {
+            0
+        }
+}
+
+/// Arm-joint speed under which the follower arm counts as at rest for the rest clock
+/// [rad/s]: above a demonstration's stillness (≤ 0.02 at a pause), below its motions except
+/// their first and last few per cent, and above the ±0.1 rad/s a policy's arm trembles with
+/// while it holds the cup.
+pub const REST_SPEED_RAD_S: f32 = 0.2;
+
+/// Longest rest the clock measures [s]; longer rests read the same.
+pub const REST_CLOCK_MAX_S: f64 = 2.0;
+
+/// [`REST_CLOCK_MAX_S`] in joint ticks at the recordings' 1 kHz (the scan bound in training).
+const REST_CLOCK_MAX_TICKS: usize = 2000;
+
+/// Values of the rest-clock input.
+pub const REST_CLOCK_DIMS: usize = 2;
+
+/// Time constant of the rest clock's decaying part [s]: about the demonstrations' pauses.
+pub const REST_CLOCK_TAU_S: f64 = 0.3;
+
+/// Whether every arm joint (`arm`: the non-gripper joints' indices) of a raw state
+/// `[θ, θ̇, τ]` moves slower than [`REST_SPEED_RAD_S`].
+pub fn arm_at_rest(state_raw: &[f32], arm: &[usize]) -> bool {
+    let dof = state_raw.len() / 3;
+    arm.iter()
+        .all(|&j| state_raw[dof + j].abs() < REST_SPEED_RAD_S)
+}
+
+/// Appends the rest-clock input for an arm at rest for `rest_s` seconds (0 = moving):
+/// `min(rest, 2 s) / 1 s` and `exp(−rest / 0.3 s)`. Training and serving compute it the same way.
+pub fn push_rest_clock(input: &mut Vec<f32>, rest_s: f64) {
+    let r = rest_s.clamp(0.0, REST_CLOCK_MAX_S);
+    input.push(r as f32);
+    input.push((-r / REST_CLOCK_TAU_S).exp() as f32);
 }
 
 /// Seconds over which the elapsed-time input's linear part grows from 0 to 1 (about a
@@ -1180,6 +1238,47 @@ pub(crate) mod tests {
         let all: Vec<usize> = (0..5).chain(18..29).collect();
         assert_eq!(ds.motion_onsets(false, 1.0, 0.02), all);
         assert!(ds.motion_onsets(false, 0.05, 1.0).is_empty());
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// The rest clock of a sample is the time since the follower arm last moved (the
+    /// gripper does not count), or since the episode began.
+    #[test]
+    fn rest_clock_counts_from_the_last_moving_tick() {
+        let d = dir("rest");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            rest_clock: true,
+            ..DatasetConfig::default()
+        };
+        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (dof, sd) = (ds.spec.dof(), ds.state_dim());
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // The arm still until tick 100, moving over ticks 100–149, still again; the gripper
+        // (index 4) always moving.
+        for k in 0..e.ticks() {
+            let v = if (100..150).contains(&k) { 0.5 } else { 0.0 };
+            for j in 0..dof {
+                e.follower[k * sd + dof + j] = if j == 4 { 1.0 } else { v };
+            }
+        }
+        assert_eq!(ds.input_dim(), sd + REST_CLOCK_DIMS);
+        let clock = |t: usize| {
+            let s = ds.sample(false, t);
+            s.state[sd..].to_vec()
+        };
+        let want = |rest_s: f64| {
+            let mut v = Vec::new();
+            push_rest_clock(&mut v, rest_s);
+            v
+        };
+        assert_eq!(clock(0), want(0.0));
+        assert_eq!(clock(5), want(0.05), "still since the episode began");
+        assert_eq!(clock(12), want(0.0), "moving");
+        assert_eq!(clock(20), want(0.051), "still since tick 149");
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -202,6 +202,11 @@ enum Command {
         /// serving), so that at rest it can tell when the demonstrations moved on
         #[arg(long)]
         elapsed_time: bool,
+        /// Give the policy how long its arm has been at rest (restarting at every stop;
+        /// serving keeps each robot's clock), so that it can tell a pause that has just begun
+        /// from one about to end — e.g. when to lift the gripped cup
+        #[arg(long)]
+        rest_clock: bool,
         /// Add the instruction's token to every action query of the decoder too, not only to
         /// the encoder's tokens, so each predicted action sees the instruction directly.
         /// Default: the config's (`cpu`: true, `paper`: false, as in the paper)
@@ -422,6 +427,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cameras,
             history_frames,
             elapsed_time,
+            rest_clock,
             language_in_queries,
             velocity_noise,
             torque_noise,
@@ -470,6 +476,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cameras: cameras.map(|c| c.0),
                 history_frames,
                 elapsed_time,
+                rest_clock,
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;

@@ -177,6 +177,40 @@ pub struct ObservationCheck {
     history: Option<History>,
     /// Whether the policy takes the time since the trial began.
     elapsed_time: bool,
+    /// Each robot's rest clock, for a policy that takes how long its arm has been at rest.
+    rest: Option<RestClock>,
+}
+
+/// Per robot, the stamp of the last observation and of the last one whose arm was moving
+/// ([`crate::dataset::arm_at_rest`]): the serving side of [`crate::dataset::DatasetConfig::rest_clock`]
+/// (shared by the clones of one model's [`ObservationCheck`]).
+#[derive(Debug, Clone, Default)]
+struct RestClock {
+    robots: Arc<Mutex<HashMap<String, RestStamps>>>,
+}
+
+/// One robot's (last observation stamp, last moving observation's stamp) [ns].
+type RestStamps = (u64, Option<u64>);
+
+impl RestClock {
+    /// How long (at `t_ns`) the arm of `robot` has been at rest, given whether it is now: the
+    /// time since its last moving observation, or since the trial began (stamp 0) if none
+    /// moved yet. A stamp earlier than the last one is a new trial.
+    fn rest_s(&self, robot: &RobotId, t_ns: u64, at_rest: bool) -> f64 {
+        let mut map = self
+            .robots
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let entry = map.entry(robot.as_str().to_owned()).or_insert((t_ns, None));
+        if entry.0 > t_ns {
+            *entry = (t_ns, None);
+        }
+        entry.0 = t_ns;
+        if !at_rest {
+            entry.1 = Some(t_ns);
+        }
+        t_ns.saturating_sub(entry.1.unwrap_or(0)) as f64 * 1e-9
+    }
 }
 
 /// Per robot, the raw follower states of the last `span_ns` of edge time: what a policy
@@ -229,6 +263,7 @@ impl ObservationCheck {
                 states: Arc::default(),
             }),
             elapsed_time: meta.dataset.elapsed_time,
+            rest: meta.dataset.rest_clock.then(RestClock::default),
         }
     }
 
@@ -378,6 +413,11 @@ impl ObservationCheck {
             // The edge's clock restarts at every trial, as a recording's does.
             let t_s = obs.header.stamp.as_nanos() as f64 * 1e-9;
             crate::dataset::push_elapsed(&mut state, t_s);
+        }
+        if let Some(clock) = &self.rest {
+            let at_rest = crate::dataset::arm_at_rest(&state_raw, &self.spec.arm_indices());
+            let rest_s = clock.rest_s(robot, obs.header.stamp.as_nanos(), at_rest);
+            crate::dataset::push_rest_clock(&mut state, rest_s);
         }
         Ok((state_raw, state, images))
     }
@@ -1409,6 +1449,69 @@ mod tests {
             assert_eq!(p.state[d..], want[..]);
             assert_eq!(m.infer(std::slice::from_ref(&p)).unwrap().chunks.len(), 1);
         }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A policy with a rest clock gets, per robot, the time since its arm last moved (or
+    /// since the trial began): a moving gripper does not count, a stamp going back is a new
+    /// trial, and the model runs on the wider input.
+    #[test]
+    fn a_policy_with_a_rest_clock_gets_each_robots_time_at_rest() {
+        let dir = tiny_policy(
+            "rest",
+            EncoderKind::None,
+            &CAMS,
+            DatasetConfig {
+                rest_clock: true,
+                ..DatasetConfig::default()
+            },
+        );
+        let mut m = model(&dir);
+        let spec = RobotSpec::open_manipulator_x();
+        let (d, dof) = (spec.state_dim(), spec.dof());
+        let gripper = spec.gripper_indices()[0];
+        // Arm joints at 0.5 rad/s (moving) or still; the gripper at 1 rad/s either way.
+        let at = |m: &Model, robot: &str, seq: u64, moving: bool| -> Prepared {
+            let mut obs = observation(robot, seq, "x");
+            obs.follower.velocity = (0..dof)
+                .map(|j| match (j == gripper, moving) {
+                    (true, _) => 1.0,
+                    (false, true) => 0.5,
+                    (false, false) => 0.0,
+                })
+                .collect();
+            m.check()
+                .prepare(RobotId::new(robot).unwrap(), &obs, Instant::now())
+                .unwrap()
+        };
+        let clock = |p: &Prepared| p.state[d..].to_vec();
+        let close = |got: Vec<f32>, rest_s: f64| {
+            let mut want = Vec::new();
+            crate::dataset::push_rest_clock(&mut want, rest_s);
+            assert_eq!(got.len(), want.len());
+            assert!(
+                got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5),
+                "{got:?} against {want:?} for {rest_s} s"
+            );
+        };
+        // Still from the start: the trial's time.
+        close(clock(&at(&m, "cell-1", 0, false)), 0.0);
+        close(clock(&at(&m, "cell-1", 5, false)), 0.05);
+        // Moving: zero; then at rest since the last moving observation.
+        close(clock(&at(&m, "cell-1", 6, true)), 0.0);
+        close(clock(&at(&m, "cell-1", 10, false)), 0.04);
+        close(clock(&at(&m, "cell-1", 250, false)), 2.0);
+        // Another robot has its own clock; a stamp going back is a new trial.
+        close(clock(&at(&m, "cell-2", 8, false)), 0.08);
+        let restart = at(&m, "cell-1", 3, false);
+        close(clock(&restart), 0.03);
+        assert_eq!(
+            m.infer(std::slice::from_ref(&restart))
+                .unwrap()
+                .chunks
+                .len(),
+            1
+        );
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -170,6 +170,15 @@ impl RobotSpec {
             .collect()
     }
 
+    /// Indices of every joint that is not a gripper (the arm joints), in spec order.
+    pub fn arm_indices(&self) -> Vec<usize> {
+        self.joints()
+            .enumerate()
+            .filter(|(_, j)| j.kind != JointKind::Gripper)
+            .map(|(i, _)| i)
+            .collect()
+    }
+
     /// Values per role per tick: (θ, θ̇, τ) for every joint.
     pub fn state_dim(&self) -> usize {
         3 * self.dof()
