@@ -108,18 +108,15 @@ fn soft_and_strong_demonstrations_succeed_in_the_paper_bands() {
              mean angle {mean:.3} rad"
         );
         mean_angle.push(mean);
-        // The target is ≥ 0.8 for both. Measured (seeds 0–3, waypoints inside the joint
-        // limits): soft angle 0.73, torque 0.99; strong torque 0.99 but the strong angle only
-        // 0.23 in band, mostly below 3.25 rad (with the old waypoints, which pushed the wrists
-        // into their stops: soft 0.78, strong 0.18).
-        // Strong grips that reach the band (0.19–0.25 N·m) squeeze a half to about its
-        // height, and it turns over in the fingers as the twist begins (5/12 strong
-        // demonstrations twisted); the operator squeezes 0.16–0.19 N·m, which twists 12/12.
-        // The strong-angle bound is that measured shortfall, not the goal (ARCHITECTURE.md).
+        // The target is ≥ 0.8 for both. Measured (seeds 0–3) with the sponge solver's 8 PGS
+        // iterations (session 19): soft angle 0.87, torque 1.00; strong torque 1.00 but the
+        // strong angle only 0.47 in band, the rest below 3.25 rad (mean 3.248). With 4
+        // iterations: soft 0.73, strong 0.23. The strong-angle bound is that measured
+        // shortfall, not the goal (ARCHITECTURE.md, "Sponge cell").
         let angle_bound = if instruction.starts_with("softly") {
-            0.7
+            0.8
         } else {
-            0.2
+            0.4
         };
         assert!(
             angle >= angle_bound && torque >= 0.8,

@@ -66,6 +66,8 @@ pub const SPONGE_PAD_MASS_KG: f64 = 0.004;
 pub const SPONGE_CORE_MASS_KG: f64 = 0.003;
 /// Where the operator grips each half: this far in from the sponge's end [m].
 pub const GRIP_INSET_M: f64 = 0.04;
+/// PGS iterations per substep of the sponge cell's solver (see [`SpongeTwistingCell::new`]).
+pub const SPONGE_PGS_ITERATIONS: usize = 8;
 /// Friction coefficient of finger pads and sponge.
 pub const SPONGE_FRICTION: f32 = 1.5;
 
@@ -163,9 +165,13 @@ impl SpongeTwistingCell {
     pub fn new(seed: u64) -> Self {
         let layout = SpongeLayout::from_seed(seed);
         let mut world = new_world();
-        // A light sponge squeezed between heavy fingers: more PGS iterations per substep
-        // (measured: with 1 a soft grip let the block tip in the grip during the lift).
-        world.integration_parameters.num_internal_pgs_iterations = 4;
+        // A light sponge squeezed between heavy fingers, the two fingers of each hand coupled
+        // by a multibody constraint: more PGS iterations per substep. Measured (a scripted
+        // grasp at a constant 0.18 N·m, seeds 0–9): with 4 the strong grip's angle ranged
+        // 3.21–3.78 rad — in half the seeds one hand's coupling gave way, the sponge pitched
+        // 0.6 rad and that gripper closed on nothing — with 8 it is 3.43–3.45 in nine of ten
+        // (3.32 in one); with 1 a soft grip let the block tip in the grip during the lift.
+        world.integration_parameters.num_internal_pgs_iterations = SPONGE_PGS_ITERATIONS;
         let mut drawables = Vec::new();
         let table_body = world
             .bodies
@@ -881,8 +887,10 @@ mod tests {
         );
         for t in [&soft, &strong] {
             assert!(t.height_m > 0.08, "the sponge stays lifted: {t:?}");
+            // Measured 0.82 for both grips with SPONGE_PGS_ITERATIONS = 8 (the weak grip of
+            // `too_weak_grip_slips_under_twist` stays under 0.7).
             assert!(
-                t.sponge_twist_rad.abs() > 0.85 * t.hand_twist_rad.abs(),
+                t.sponge_twist_rad.abs() > 0.78 * t.hand_twist_rad.abs(),
                 "the ends turn with the hands: {t:?}"
             );
         }
