@@ -484,6 +484,13 @@ pub fn train(
             )));
         }
     }
+    let (image_h, image_w) = ds.image_size();
+    if cfg.image_shift_px as usize * 4 >= image_h.min(image_w) && ds.cameras() > 0 {
+        return Err(BrainError::Config(format!(
+            "image shift {} px is too large for {image_h}×{image_w} images (keep it under a quarter of the smaller side)",
+            cfg.image_shift_px
+        )));
+    }
     let device = Device::Cpu;
     let mut act = act.clone();
     act.cameras = ds.cameras();
@@ -589,13 +596,6 @@ pub fn train(
     let mut step = start;
     let mut interrupted = false;
     let grippers = ds.spec.gripper_indices();
-    let (image_h, image_w) = ds.image_size();
-    if cfg.image_shift_px as usize * 4 >= image_h.min(image_w) && ds.cameras() > 0 {
-        return Err(BrainError::Config(format!(
-            "image shift {} px is too large for {image_h}×{image_w} images (keep it under a quarter of the smaller side)",
-            cfg.image_shift_px
-        )));
-    }
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             interrupted = true;
