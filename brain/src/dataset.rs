@@ -726,29 +726,14 @@ impl Dataset {
     /// grip starts or ends — where, in a force task, the instruction decides what happens next
     /// while the observed follower state does not yet show it. A few per cent of the data.
     pub fn grip_transitions(&self, val: bool, threshold_nm: f32) -> Vec<usize> {
-        let d = self.state_dim();
         let dof = self.spec.dof();
         let grippers = self.spec.gripper_indices();
-        let chunk = self.config.chunk;
-        let mut out = Vec::new();
-        let mut base = 0;
-        for seq in self.split(val) {
-            let e = &self.episodes[seq.episode];
-            let r = e.ticks_per_frame;
-            let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
-            for t in 0..seq.len {
-                let last = (t + chunk - 1).min(seq.len - 1);
-                let (a, b) = (tick(t) * d, tick(last) * d);
-                if grippers.iter().any(|&g| {
-                    let j = 2 * dof + g;
-                    (e.leader[b + j] - e.leader[a + j]).abs() > threshold_nm
-                }) {
-                    out.push(base + t);
-                }
-            }
-            base += seq.len;
-        }
-        out
+        self.chunks_where(val, |e, a, b| {
+            grippers.iter().any(|&g| {
+                let j = 2 * dof + g;
+                (e.leader[b + j] - e.leader[a + j]).abs() > threshold_nm
+            })
+        })
     }
 
     /// Indices (into [`Dataset::sample`] of a split) of the *motion onsets*: samples whose
@@ -759,9 +744,22 @@ impl Dataset {
     /// pause has lasted, so these few samples are outnumbered by the pause's "stay" samples
     /// with the same observation, and a policy trained uniformly never leaves the pause.
     pub fn motion_onsets(&self, val: bool, rest_rad_s: f32, move_rad: f32) -> Vec<usize> {
-        let d = self.state_dim();
         let dof = self.spec.dof();
         let arm = self.spec.arm_indices();
+        self.chunks_where(val, |e, a, b| {
+            arm.iter()
+                .all(|&j| e.follower[a + dof + j].abs() < rest_rad_s)
+                && arm
+                    .iter()
+                    .any(|&j| (e.leader[b + j] - e.leader[a + j]).abs() > move_rad)
+        })
+    }
+
+    /// Indices (into [`Dataset::sample`] of a split) of the samples for which `keep(episode,
+    /// a, b)` holds, `a` and `b` the offsets (into the episode's per-tick state arrays) of the
+    /// sample's first and last chunk step.
+    fn chunks_where(&self, val: bool, keep: impl Fn(&Episode, usize, usize) -> bool) -> Vec<usize> {
+        let d = self.state_dim();
         let chunk = self.config.chunk;
         let mut out = Vec::new();
         let mut base = 0;
@@ -771,15 +769,7 @@ impl Dataset {
             let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
             for t in 0..seq.len {
                 let last = (t + chunk - 1).min(seq.len - 1);
-                let (a, b) = (tick(t) * d, tick(last) * d);
-                let at_rest = arm
-                    .iter()
-                    .all(|&j| e.follower[a + dof + j].abs() < rest_rad_s);
-                if at_rest
-                    && arm
-                        .iter()
-                        .any(|&j| (e.leader[b + j] - e.leader[a + j]).abs() > move_rad)
-                {
+                if keep(e, tick(t) * d, tick(last) * d) {
                     out.push(base + t);
                 }
             }

@@ -184,8 +184,10 @@ pub struct ObservationCheck {
 /// Per robot, the stamp of the last observation and of the last one whose arm was moving
 /// ([`crate::dataset::arm_at_rest`]): the serving side of [`crate::dataset::DatasetConfig::rest_clock`]
 /// (shared by the clones of one model's [`ObservationCheck`]).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 struct RestClock {
+    /// The spec's arm (non-gripper) joints, whose speeds say whether the arm is at rest.
+    arm: Vec<usize>,
     robots: Arc<Mutex<HashMap<String, RestStamps>>>,
 }
 
@@ -193,10 +195,11 @@ struct RestClock {
 type RestStamps = (u64, Option<u64>);
 
 impl RestClock {
-    /// How long (at `t_ns`) the arm of `robot` has been at rest, given whether it is now: the
-    /// time since its last moving observation, or since the trial began (stamp 0) if none
+    /// How long (at `t_ns`) the arm of `robot`, in raw state `state_raw`, has been at rest:
+    /// the time since its last moving observation, or since the trial began (stamp 0) if none
     /// moved yet. A stamp earlier than the last one is a new trial.
-    fn rest_s(&self, robot: &RobotId, t_ns: u64, at_rest: bool) -> f64 {
+    fn rest_s(&self, robot: &RobotId, t_ns: u64, state_raw: &[f32]) -> f64 {
+        let at_rest = crate::dataset::arm_at_rest(state_raw, &self.arm);
         let mut map = self
             .robots
             .lock()
@@ -263,7 +266,10 @@ impl ObservationCheck {
                 states: Arc::default(),
             }),
             elapsed_time: meta.dataset.elapsed_time,
-            rest: meta.dataset.rest_clock.then(RestClock::default),
+            rest: meta.dataset.rest_clock.then(|| RestClock {
+                arm: meta.spec.arm_indices(),
+                robots: Arc::default(),
+            }),
         }
     }
 
@@ -415,8 +421,7 @@ impl ObservationCheck {
             crate::dataset::push_elapsed(&mut state, t_s);
         }
         if let Some(clock) = &self.rest {
-            let at_rest = crate::dataset::arm_at_rest(&state_raw, &self.spec.arm_indices());
-            let rest_s = clock.rest_s(robot, obs.header.stamp.as_nanos(), at_rest);
+            let rest_s = clock.rest_s(robot, obs.header.stamp.as_nanos(), &state_raw);
             crate::dataset::push_rest_clock(&mut state, rest_s);
         }
         Ok((state_raw, state, images))
