@@ -85,6 +85,13 @@ pub struct DatasetConfig {
     /// time. Default off.
     #[serde(default)]
     pub rest_clock: bool,
+    /// With [`DatasetConfig::rest_clock`]: the clock runs only while every gripper also
+    /// squeezes something and is still ([`RestRule`]) — how long the gripped object has been
+    /// held still, which ends the pause before the lift without ending the other pauses by
+    /// time (the arm-only clock ended the approach's too, closing the gripper short of the
+    /// cup). Default off.
+    #[serde(default)]
+    pub rest_clock_gripped: bool,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -129,6 +136,7 @@ impl Default for DatasetConfig {
             history_frames: 0,
             elapsed_time: false,
             rest_clock: false,
+            rest_clock_gripped: false,
         }
     }
 }
@@ -801,11 +809,11 @@ impl Dataset {
             push_elapsed(&mut state, tick(t) as f64 * e.tick_period_s);
         }
         if self.config.rest_clock {
-            let arm = self.spec.arm_indices();
+            let rule = RestRule::new(&self.spec, &self.config);
             let moving = (0..=tick(t))
                 .rev()
                 .take(REST_CLOCK_MAX_TICKS)
-                .find(|&k| !arm_at_rest(&e.follower[k * d..(k + 1) * d], &arm));
+                .find(|&k| !rule.at_rest(&e.follower[k * d..(k + 1) * d]));
             let rest_ticks = moving.map_or(tick(t), |k| tick(t) - k);
             push_rest_clock(&mut state, rest_ticks as f64 * e.tick_period_s);
         }
@@ -872,6 +880,43 @@ pub fn arm_at_rest(state_raw: &[f32], arm: &[usize]) -> bool {
     let dof = state_raw.len() / 3;
     arm.iter()
         .all(|&j| state_raw[dof + j].abs() < REST_SPEED_RAD_S)
+}
+
+/// Gripper torque above which a still gripper counts as squeezing something for
+/// [`DatasetConfig::rest_clock_gripped`] [N·m]: below the softest demonstrated grip (cup
+/// 0.02–0.03), above an open or freely closing gripper's (~0).
+pub const GRIP_SQUEEZE_NM: f32 = 0.01;
+
+/// What counts as at rest for the rest clock of a robot: every arm joint slower than
+/// [`REST_SPEED_RAD_S`] and, with [`DatasetConfig::rest_clock_gripped`], every gripper still
+/// too and squeezing with more than [`GRIP_SQUEEZE_NM`]. Training and serving share it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RestRule {
+    arm: Vec<usize>,
+    /// The grippers that must squeeze, if the rule asks for a grip.
+    grippers: Option<Vec<usize>>,
+}
+
+impl RestRule {
+    /// The rule `config` asks for on `spec`.
+    pub fn new(spec: &RobotSpec, config: &DatasetConfig) -> Self {
+        Self {
+            arm: spec.arm_indices(),
+            grippers: config.rest_clock_gripped.then(|| spec.gripper_indices()),
+        }
+    }
+
+    /// Whether a raw state `[θ, θ̇, τ]` is at rest.
+    pub fn at_rest(&self, state_raw: &[f32]) -> bool {
+        let dof = state_raw.len() / 3;
+        arm_at_rest(state_raw, &self.arm)
+            && self.grippers.as_ref().is_none_or(|g| {
+                g.iter().all(|&j| {
+                    state_raw[dof + j].abs() < REST_SPEED_RAD_S
+                        && state_raw[2 * dof + j] > GRIP_SQUEEZE_NM
+                })
+            })
+    }
 }
 
 /// Appends the rest-clock input for an arm at rest for `rest_s` seconds (0 = moving):
@@ -1269,6 +1314,53 @@ pub(crate) mod tests {
         assert_eq!(clock(5), want(0.05), "still since the episode began");
         assert_eq!(clock(12), want(0.0), "moving");
         assert_eq!(clock(20), want(0.051), "still since tick 149");
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// With the gripped rule the clock runs only while the arm is still *and* the gripper
+    /// is still and squeezing: a still arm with an open (unloaded) gripper, or a gripper
+    /// still closing, reads as moving.
+    #[test]
+    fn gripped_rest_clock_counts_only_while_the_gripper_squeezes() {
+        let d = dir("rest-gripped");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            rest_clock: true,
+            rest_clock_gripped: true,
+            ..DatasetConfig::default()
+        };
+        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (dof, sd) = (ds.spec.dof(), ds.state_dim());
+        let g = ds.spec.gripper_indices()[0];
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // The arm still throughout; the gripper open and unloaded until tick 100, closing
+        // over ticks 100–149 (moving, loaded), squeezing still from tick 150 on.
+        for k in 0..e.ticks() {
+            for j in 0..dof {
+                let (v, tau) = match (j == g, k) {
+                    (false, _) | (true, 0..100) => (0.0, 0.0),
+                    (true, 100..150) => (1.5, 0.02),
+                    (true, _) => (0.0, 0.03),
+                };
+                e.follower[k * sd + dof + j] = v;
+                e.follower[k * sd + 2 * dof + j] = tau;
+            }
+        }
+        let clock = |t: usize| ds.sample(false, t).state[sd..].to_vec();
+        let want = |rest_s: f64| {
+            let mut v = Vec::new();
+            push_rest_clock(&mut v, rest_s);
+            v
+        };
+        assert_eq!(clock(5), want(0.0), "an unloaded gripper is not a grip");
+        assert_eq!(clock(12), want(0.0), "closing");
+        assert_eq!(clock(20), want(0.051), "squeezing still since tick 149");
+        // The arm rule alone counts the open-gripper pause too.
+        ds.config.rest_clock_gripped = false;
+        assert_eq!(ds.sample(false, 5).state[sd..].to_vec(), want(0.05));
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -31,6 +31,15 @@ struct Cli {
     workers: Option<u16>,
 }
 
+/// What the rest clock (`train --rest-clock`) counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum RestClockKind {
+    /// The time since any arm joint last moved.
+    Arm,
+    /// The time the arm has been still with every gripper still and squeezing something.
+    Gripped,
+}
+
 /// Named model configurations.
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum Preset {
@@ -204,9 +213,10 @@ enum Command {
         elapsed_time: bool,
         /// Give the policy how long its arm has been at rest (restarting at every stop;
         /// serving keeps each robot's clock), so that it can tell a pause that has just begun
-        /// from one about to end — e.g. when to lift the gripped cup
-        #[arg(long)]
-        rest_clock: bool,
+        /// from one about to end — e.g. when to lift the gripped cup. `--rest-clock` alone is
+        /// `arm` (every stop); `gripped` counts only while the grippers hold something still
+        #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "arm", value_name = "KIND")]
+        rest_clock: Option<RestClockKind>,
         /// Add the instruction's token to every action query of the decoder too, not only to
         /// the encoder's tokens, so each predicted action sees the instruction directly.
         /// Default: the config's (`cpu`: true, `paper`: false, as in the paper)
@@ -476,7 +486,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 cameras: cameras.map(|c| c.0),
                 history_frames,
                 elapsed_time,
-                rest_clock,
+                rest_clock: rest_clock.is_some(),
+                rest_clock_gripped: rest_clock == Some(RestClockKind::Gripped),
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;

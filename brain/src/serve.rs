@@ -181,13 +181,13 @@ pub struct ObservationCheck {
     rest: Option<RestClock>,
 }
 
-/// Per robot, the stamp of the last observation and of the last one whose arm was moving
-/// ([`crate::dataset::arm_at_rest`]): the serving side of [`crate::dataset::DatasetConfig::rest_clock`]
+/// Per robot, the stamp of the last observation and of the last one not at rest
+/// ([`crate::dataset::RestRule`]): the serving side of [`crate::dataset::DatasetConfig::rest_clock`]
 /// (shared by the clones of one model's [`ObservationCheck`]).
 #[derive(Debug, Clone)]
 struct RestClock {
-    /// The spec's arm (non-gripper) joints, whose speeds say whether the arm is at rest.
-    arm: Vec<usize>,
+    /// What counts as at rest, as in training.
+    rule: crate::dataset::RestRule,
     robots: Arc<Mutex<HashMap<String, RestStamps>>>,
 }
 
@@ -199,7 +199,7 @@ impl RestClock {
     /// the time since its last moving observation, or since the trial began (stamp 0) if none
     /// moved yet. A stamp earlier than the last one is a new trial.
     fn rest_s(&self, robot: &RobotId, t_ns: u64, state_raw: &[f32]) -> f64 {
-        let at_rest = crate::dataset::arm_at_rest(state_raw, &self.arm);
+        let at_rest = self.rule.at_rest(state_raw);
         let mut map = self
             .robots
             .lock()
@@ -267,7 +267,7 @@ impl ObservationCheck {
             }),
             elapsed_time: meta.dataset.elapsed_time,
             rest: meta.dataset.rest_clock.then(|| RestClock {
-                arm: meta.spec.arm_indices(),
+                rule: crate::dataset::RestRule::new(&meta.spec, &meta.dataset),
                 robots: Arc::default(),
             }),
         }

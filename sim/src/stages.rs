@@ -15,6 +15,11 @@ pub const ABOVE_TOLERANCE_M: f64 = 0.015;
 /// starts there.
 pub const GRASP_SETTLE_S: f64 = 0.25;
 
+/// Height of the held cup's bottom above the table that counts as picked [m]. It was 1 cm
+/// until session 20, and most policy "picks" were then the cup clamped and tipped up a
+/// centimetre by the wrist while the shoulder never lifted; the demonstrations lift it ~10 cm.
+pub const PICK_HEIGHT_M: f64 = 0.03;
+
 /// Normal force per finger above which the cup counts as gripped [N].
 pub const GRIP_FORCE_N: f64 = 0.5;
 
@@ -56,7 +61,7 @@ impl CupStages {
                 self.grasp_end_s = Some(t);
             }
         }
-        if self.reached_s[0].is_none() && gripped && bottom_z > 0.01 {
+        if self.reached_s[0].is_none() && gripped && bottom_z > PICK_HEIGHT_M {
             self.reached_s[0] = Some(t);
         }
         if self.reached_s[0].is_some()
