@@ -1276,20 +1276,35 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
     }
 
-    /// The rest clock of a sample is the time since the follower arm last moved (the
-    /// gripper does not count), or since the episode began.
-    #[test]
-    fn rest_clock_counts_from_the_last_moving_tick() {
-        let d = dir("rest");
+    /// A 300-tick recording loaded without DABI and with a rest clock (`gripped`: the
+    /// gripped rule), in its scratch folder.
+    fn rest_clock_dataset(name: &str, gripped: bool) -> (PathBuf, Dataset) {
+        let d = dir(name);
         write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
         let cfg = DatasetConfig {
             chunk: 4,
             val_fraction: 0.0,
             dabi: false,
             rest_clock: true,
+            rest_clock_gripped: gripped,
             ..DatasetConfig::default()
         };
-        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        (d, ds)
+    }
+
+    /// The rest-clock input for `rest_s` seconds at rest.
+    fn rest_clock_input(rest_s: f64) -> Vec<f32> {
+        let mut v = Vec::new();
+        push_rest_clock(&mut v, rest_s);
+        v
+    }
+
+    /// The rest clock of a sample is the time since the follower arm last moved (the
+    /// gripper does not count), or since the episode began.
+    #[test]
+    fn rest_clock_counts_from_the_last_moving_tick() {
+        let (d, mut ds) = rest_clock_dataset("rest", false);
         let (dof, sd) = (ds.spec.dof(), ds.state_dim());
         let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
         // The arm still until tick 100, moving over ticks 100–149, still again; the gripper
@@ -1301,15 +1316,8 @@ pub(crate) mod tests {
             }
         }
         assert_eq!(ds.input_dim(), sd + REST_CLOCK_DIMS);
-        let clock = |t: usize| {
-            let s = ds.sample(false, t);
-            s.state[sd..].to_vec()
-        };
-        let want = |rest_s: f64| {
-            let mut v = Vec::new();
-            push_rest_clock(&mut v, rest_s);
-            v
-        };
+        let clock = |t: usize| ds.sample(false, t).state[sd..].to_vec();
+        let want = rest_clock_input;
         assert_eq!(clock(0), want(0.0));
         assert_eq!(clock(5), want(0.05), "still since the episode began");
         assert_eq!(clock(12), want(0.0), "moving");
@@ -1322,17 +1330,7 @@ pub(crate) mod tests {
     /// still closing, reads as moving.
     #[test]
     fn gripped_rest_clock_counts_only_while_the_gripper_squeezes() {
-        let d = dir("rest-gripped");
-        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
-        let cfg = DatasetConfig {
-            chunk: 4,
-            val_fraction: 0.0,
-            dabi: false,
-            rest_clock: true,
-            rest_clock_gripped: true,
-            ..DatasetConfig::default()
-        };
-        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (d, mut ds) = rest_clock_dataset("rest-gripped", true);
         let (dof, sd) = (ds.spec.dof(), ds.state_dim());
         let g = ds.spec.gripper_indices()[0];
         let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
@@ -1350,11 +1348,7 @@ pub(crate) mod tests {
             }
         }
         let clock = |t: usize| ds.sample(false, t).state[sd..].to_vec();
-        let want = |rest_s: f64| {
-            let mut v = Vec::new();
-            push_rest_clock(&mut v, rest_s);
-            v
-        };
+        let want = rest_clock_input;
         assert_eq!(clock(5), want(0.0), "an unloaded gripper is not a grip");
         assert_eq!(clock(12), want(0.0), "closing");
         assert_eq!(clock(20), want(0.051), "squeezing still since tick 149");
