@@ -40,8 +40,11 @@ use crate::text::EncoderKind;
 const SERVE_READY_S: f64 = 300.0;
 /// How long each edge waits for the brain before a trial.
 const EDGE_WAIT_BRAIN_S: f64 = 120.0;
-/// Wall seconds a lockstep trial may take per simulated second before the evaluation gives it
-/// up as hung (a real-time trial: 4).
+/// Wall seconds a real-time trial may take per simulated second before the evaluation gives
+/// it up as hung (it runs at about 1×).
+const REALTIME_WALL_PER_SIM_S: f64 = 4.0;
+/// The same for a lockstep trial, which runs as fast as the model answers: on a busy machine
+/// (an ensemble, a training beside it) measured over 4×; bounded only against a hang.
 const LOCKSTEP_WALL_PER_SIM_S: f64 = 30.0;
 
 /// What to evaluate and how.
@@ -772,17 +775,13 @@ fn run_model(
             Some((i, tx.clone())),
         )
     };
-    // Wall time per second of trial: real-time trials run at about 1×; a lockstep trial runs
-    // as fast as the model answers, which on a busy machine (an ensemble, a training beside
-    // it) measured over 4× — it is bounded only against a hang.
-    let wall_per_trial_s = if cfg.lockstep.is_some() {
+    let wall_per_sim_s = if cfg.lockstep.is_some() {
         LOCKSTEP_WALL_PER_SIM_S
     } else {
-        4.0
+        REALTIME_WALL_PER_SIM_S
     };
-    let per_edge_s = EDGE_WAIT_BRAIN_S
-        + cfg.trials as f64 * (wall_per_trial_s * cfg.max_duration_s + 30.0)
-        + 60.0;
+    let per_edge_s =
+        EDGE_WAIT_BRAIN_S + cfg.trials as f64 * (wall_per_sim_s * cfg.max_duration_s + 30.0) + 60.0;
     let parallel = if cfg.sequential {
         1
     } else {

@@ -77,7 +77,7 @@ pub struct DatasetConfig {
     /// The time since the episode began as more state inputs ([`push_elapsed`]), so that
     /// at rest the policy can tell when the demonstrations moved on. Default off.
     pub elapsed_time: bool,
-    /// How long the follower arm has been at rest as more state inputs ([`arm_at_rest`],
+    /// How long the follower arm has been at rest as more state inputs ([`RestRule`],
     /// [`push_rest_clock`]): at rest the state does not say how long a pause has lasted, so
     /// a policy otherwise cannot tell a pause that has just begun from one about to end (the
     /// arm then holds the gripped cup and never lifts). Unlike [`DatasetConfig::elapsed_time`]
@@ -874,14 +874,6 @@ pub const REST_CLOCK_DIMS: usize = 2;
 /// Time constant of the rest clock's decaying part [s]: about the demonstrations' pauses.
 pub const REST_CLOCK_TAU_S: f64 = 0.3;
 
-/// Whether every arm joint (`arm`: the non-gripper joints' indices) of a raw state
-/// `[θ, θ̇, τ]` moves slower than [`REST_SPEED_RAD_S`].
-pub fn arm_at_rest(state_raw: &[f32], arm: &[usize]) -> bool {
-    let dof = state_raw.len() / 3;
-    arm.iter()
-        .all(|&j| state_raw[dof + j].abs() < REST_SPEED_RAD_S)
-}
-
 /// Gripper torque above which a still gripper counts as squeezing something for
 /// [`DatasetConfig::rest_clock_gripped`] [N·m]: below the softest demonstrated grip (cup
 /// 0.02–0.03), above an open or freely closing gripper's (~0).
@@ -909,12 +901,11 @@ impl RestRule {
     /// Whether a raw state `[θ, θ̇, τ]` is at rest.
     pub fn at_rest(&self, state_raw: &[f32]) -> bool {
         let dof = state_raw.len() / 3;
-        arm_at_rest(state_raw, &self.arm)
+        let still = |j: usize| state_raw[dof + j].abs() < REST_SPEED_RAD_S;
+        self.arm.iter().all(|&j| still(j))
             && self.grippers.as_ref().is_none_or(|g| {
-                g.iter().all(|&j| {
-                    state_raw[dof + j].abs() < REST_SPEED_RAD_S
-                        && state_raw[2 * dof + j] > GRIP_SQUEEZE_NM
-                })
+                g.iter()
+                    .all(|&j| still(j) && state_raw[2 * dof + j] > GRIP_SQUEEZE_NM)
             })
     }
 }
