@@ -108,16 +108,11 @@ fn soft_and_strong_demonstrations_succeed_in_the_paper_bands() {
              mean angle {mean:.3} rad"
         );
         mean_angle.push(mean);
-        // The target is ≥ 0.8 for both. Measured (seeds 0–3) with the sponge solver's 8 PGS
-        // iterations (session 19): soft angle 0.87, torque 1.00; strong torque 1.00 but the
-        // strong angle only 0.47 in band, the rest below 3.25 rad (mean 3.248). With 4
-        // iterations: soft 0.73, strong 0.23. The strong-angle bound is that measured
-        // shortfall, not the goal (ARCHITECTURE.md, "Sponge cell").
-        let angle_bound = if instruction.starts_with("softly") {
-            0.8
-        } else {
-            0.4
-        };
+        // The paper's target, ≥ 0.8 in band, for both. Measured (seeds 0–3) since session 21's
+        // sponge friction 0.8: soft angle 1.00, strong 1.00 (0.99 over seeds 0–23), torque
+        // 1.00 / 1.00. At friction 1.5 the halves crept round in the fingers and the strong
+        // angle was 0.47 (ARCHITECTURE.md, "Sponge cell").
+        let angle_bound = 0.8;
         assert!(
             angle >= angle_bound && torque >= 0.8,
             "{instruction}: angle {angle:.3}, torque {torque:.3} in band"

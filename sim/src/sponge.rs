@@ -68,8 +68,20 @@ pub const SPONGE_CORE_MASS_KG: f64 = 0.003;
 pub const GRIP_INSET_M: f64 = 0.04;
 /// PGS iterations per substep of the sponge cell's solver (see [`SpongeTwistingCell::new`]).
 pub const SPONGE_PGS_ITERATIONS: usize = 8;
-/// Friction coefficient of finger pads and sponge.
-pub const SPONGE_FRICTION: f32 = 1.5;
+/// Friction coefficient of finger pads and sponge (foam on a gripper pad).
+///
+/// Was 1.5 until session 21. With it, a hand yawed a few hundredths of a radian against the
+/// sponge's axis (each arm's base yaw reaches a sponge a centimetre off the bases' line, so
+/// the two hands meet it in a slight chevron) wedged its half between the fingers' corners and
+/// the half kept creeping further round in the grip under a steady squeeze (0.06–0.09 rad):
+/// a solver effect of sticking corner contacts, the finger couple pushing it back at ~0.5 N·m
+/// while it turned. The fingers then stood ~5 mm wider than the squeezed sponge, the strong
+/// grip's angle 0.25 rad short (teleoperated strong demonstrations 35 % in the angle band over
+/// seeds 0–11). At 0.7–0.9 the half slides into line with the fingers: strong 99 %, soft
+/// 100 % in band over seeds 0–23, every demonstration twisted, and the scripted twist's ends
+/// turn with the hands (0.82 of their turn at 1.5). 8 PGS iterations are still needed (at 4
+/// the strong angle is 14 % in band).
+pub const SPONGE_FRICTION: f32 = 0.8;
 
 /// Where the sponge lies in one episode (from the seed).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -887,10 +899,11 @@ mod tests {
         );
         for t in [&soft, &strong] {
             assert!(t.height_m > 0.08, "the sponge stays lifted: {t:?}");
-            // Measured 0.82 for both grips with SPONGE_PGS_ITERATIONS = 8 (the weak grip of
+            // Measured 1.00 for both grips with SPONGE_FRICTION 0.8 (0.82 at 1.5, when the
+            // halves crept round in the fingers; the weak grip of
             // `too_weak_grip_slips_under_twist` stays under 0.7).
             assert!(
-                t.sponge_twist_rad.abs() > 0.78 * t.hand_twist_rad.abs(),
+                t.sponge_twist_rad.abs() > 0.95 * t.hand_twist_rad.abs(),
                 "the ends turn with the hands: {t:?}"
             );
         }
