@@ -92,6 +92,15 @@ pub struct DatasetConfig {
     /// cup). Default off.
     #[serde(default)]
     pub rest_clock_gripped: bool,
+    /// Training data only: keep at most this much [s] of each pause of the demonstrator —
+    /// a stretch where every leader joint is slower than [`REST_SPEED_RAD_S`] — and drop the
+    /// rest of it, as if the operator had moved on sooner ([`kept_frames`]; a gripper whose
+    /// torque still ramps towards the pause's final grip keeps its steps). In a pause the
+    /// observation stands still while the time to the next motion runs down, so its samples
+    /// teach "stay" on the very observation that must, a moment later, start the next
+    /// motion. `None` keeps every step. Default `None`.
+    #[serde(default)]
+    pub trim_pauses_s: Option<f64>,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -137,6 +146,7 @@ impl Default for DatasetConfig {
             elapsed_time: false,
             rest_clock: false,
             rest_clock_gripped: false,
+            trim_pauses_s: None,
         }
     }
 }
@@ -396,8 +406,18 @@ pub struct Sequence {
     pub instruction: usize,
     /// Phase offset p (joint ticks).
     pub phase: usize,
-    /// Steps in this sequence.
+    /// Steps in this sequence (`frames.len()`).
     pub len: usize,
+    /// The episode's camera frame of each step: every frame, in order, unless
+    /// [`DatasetConfig::trim_pauses_s`] dropped some.
+    pub frames: Arc<[usize]>,
+}
+
+impl Sequence {
+    /// The episode's joint tick of step `t`: frame `k` of phase `p` is tick `k·r + p`.
+    pub fn tick(&self, e: &Episode, t: usize) -> usize {
+        (self.frames[t] * e.ticks_per_frame + self.phase).min(e.ticks() - 1)
+    }
 }
 
 /// The training and validation data of a folder of recordings.
@@ -417,6 +437,8 @@ pub struct Dataset {
     pub norm: Normalization,
     /// Files that were skipped, with the reason.
     pub skipped: Vec<(PathBuf, String)>,
+    /// Steps [`DatasetConfig::trim_pauses_s`] dropped, over both splits.
+    pub trimmed_steps: usize,
     /// The configuration used.
     pub config: DatasetConfig,
 }
@@ -630,6 +652,7 @@ impl Dataset {
         }
         let mut train = Vec::new();
         let mut val = Vec::new();
+        let mut trimmed = 0;
         for (i, e) in episodes.iter().enumerate() {
             let instruction = instructions
                 .iter()
@@ -645,11 +668,14 @@ impl Dataset {
                 if len == 0 {
                     continue;
                 }
+                let frames = kept_frames(e, phase, len, config.trim_pauses_s);
+                trimmed += len - frames.len();
                 let s = Sequence {
                     episode: i,
                     instruction,
                     phase,
-                    len,
+                    len: frames.len(),
+                    frames: frames.into(),
                 };
                 if val_episode[i] {
                     val.push(s);
@@ -672,6 +698,7 @@ impl Dataset {
             val,
             norm,
             skipped,
+            trimmed_steps: trimmed,
             config,
         })
     }
@@ -773,11 +800,9 @@ impl Dataset {
         let mut base = 0;
         for seq in self.split(val) {
             let e = &self.episodes[seq.episode];
-            let r = e.ticks_per_frame;
-            let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
             for t in 0..seq.len {
                 let last = (t + chunk - 1).min(seq.len - 1);
-                if keep(e, tick(t) * d, tick(last) * d) {
+                if keep(e, seq.tick(e, t) * d, seq.tick(e, last) * d) {
                     out.push(base + t);
                 }
             }
@@ -790,8 +815,7 @@ impl Dataset {
     pub fn sample_at(&self, seq: &Sequence, t: usize) -> Sample {
         let e = &self.episodes[seq.episode];
         let d = self.state_dim();
-        let r = e.ticks_per_frame;
-        let tick = |k: usize| (k * r + seq.phase).min(e.ticks() - 1);
+        let tick = |k: usize| seq.tick(e, k);
         let state_raw = e.follower[tick(t) * d..(tick(t) + 1) * d].to_vec();
         let mut state = state_raw.clone();
         self.norm.normalize_state(&mut state);
@@ -835,12 +859,52 @@ impl Dataset {
             state,
             motion: h > 0,
             state_raw,
-            images: images_chw(e, t),
+            images: images_chw(e, seq.frames[t]),
             instruction: seq.instruction,
             actions,
             action_pad,
         }
     }
+}
+
+/// The frames a DABI sequence (phase `phase`, `len` frames) of `e` keeps: every one, or with
+/// `trim_s` the pauses cut short ([`DatasetConfig::trim_pauses_s`]). A pause is a run of
+/// frames at which every leader joint, grippers included, is slower than [`REST_SPEED_RAD_S`];
+/// of each it keeps the first `trim_s` and, after those, the frames at which some gripper's
+/// leader torque still differs by more than [`GRIP_SQUEEZE_NM`] from where it ends the pause
+/// (a squeeze still ramping up is part of the grip, not of the wait).
+pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -> Vec<usize> {
+    let Some(trim_s) = trim_s else {
+        return (0..len).collect();
+    };
+    let d = e.state_dim();
+    let dof = e.spec.dof();
+    let grippers = e.spec.gripper_indices();
+    let leader = |k: usize| {
+        let t = (k * e.ticks_per_frame + phase).min(e.ticks() - 1);
+        &e.leader[t * d..(t + 1) * d]
+    };
+    let still = |k: usize| (0..dof).all(|j| leader(k)[dof + j].abs() < REST_SPEED_RAD_S);
+    let keep_steps = (trim_s / (e.tick_period_s * e.ticks_per_frame as f64)).round() as usize;
+    let mut out = Vec::with_capacity(len);
+    let mut k = 0;
+    while k < len {
+        if !still(k) {
+            out.push(k);
+            k += 1;
+            continue;
+        }
+        let end = (k..len).find(|&i| !still(i)).unwrap_or(len);
+        let last = leader(end - 1);
+        out.extend((k..end).filter(|&i| {
+            i < k + keep_steps
+                || grippers
+                    .iter()
+                    .any(|&g| (leader(i)[2 * dof + g] - last[2 * dof + g]).abs() > GRIP_SQUEEZE_NM)
+        }));
+        k = end;
+    }
+    out
 }
 
 /// Values of a policy's state input for a robot state of `state_dim` values: doubled with
@@ -1039,7 +1103,7 @@ fn normalization(
     let (mut state, mut action) = (Moments::new(d), Moments::new(d));
     for s in train {
         let e = &episodes[s.episode];
-        let tick = |k: usize| (k * e.ticks_per_frame + s.phase).min(e.ticks() - 1);
+        let tick = |k: usize| s.tick(e, k);
         for t in 0..s.len {
             let obs = &e.follower[tick(t) * d..(tick(t) + 1) * d];
             state.add(obs.iter().map(|&v| f64::from(v)));
@@ -1269,6 +1333,67 @@ pub(crate) mod tests {
 
     /// A 300-tick recording loaded without DABI and with a rest clock (`gripped`: the
     /// gripped rule), in its scratch folder.
+    #[test]
+    fn trimmed_pauses_keep_their_start_and_the_squeeze_ramp() {
+        let d = dir("trim");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            trim_pauses_s: Some(0.02),
+            ..DatasetConfig::default()
+        };
+        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let dof = ds.spec.dof();
+        let sd = ds.state_dim();
+        let g = 2 * dof + ds.spec.gripper_indices()[0];
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // Frame k is tick 10 k. The leader moves (joint 0 at 0.5 rad/s) except over ticks
+        // 50–199 (frames 5–19), where every joint is still and the gripper's torque ramps
+        // from 0 to 0.1 N·m over ticks 50–80, then holds.
+        for k in 0..e.ticks() {
+            let still = (50..200).contains(&k);
+            for j in 0..dof {
+                e.leader[k * sd + dof + j] = if still || j > 0 { 0.0 } else { 0.5 };
+            }
+            e.leader[k * sd + g] = (k.saturating_sub(50) as f32 / 30.0).min(1.0) * 0.1;
+        }
+        // The pause keeps its first 2 frames (0.02 s) and frame 7, where the squeeze is still
+        // more than 0.01 N·m short of its hold; frames 8–19 go.
+        let expect: Vec<usize> = (0..8).chain(20..30).collect();
+        assert_eq!(kept_frames(e, 0, 30, Some(0.02)), expect);
+        assert_eq!(kept_frames(e, 0, 30, None), (0..30).collect::<Vec<_>>());
+        // A sequence over the kept frames skips the pause: a chunk that starts in it runs on
+        // into the motion after it, and each step shows its own frame's images.
+        let seq = Sequence {
+            episode: 0,
+            instruction: 0,
+            phase: 0,
+            len: expect.len(),
+            frames: expect.clone().into(),
+        };
+        let sample = ds.sample_at(&seq, 7);
+        let lead_theta0 = |frame: usize| {
+            let e = &ds.episodes[0];
+            let mut a = e.leader[frame * 10 * sd..(frame * 10 + 1) * sd].to_vec();
+            ds.norm.normalize_action(&mut a, &sample.state_raw);
+            a[0]
+        };
+        for (k, frame) in [7, 20, 21, 22].into_iter().enumerate() {
+            assert!(
+                (sample.actions[k * sd] - lead_theta0(frame)).abs() < 1e-6,
+                "chunk step {k} is frame {frame}"
+            );
+        }
+        assert_eq!(sample.images, images_chw(&ds.episodes[0], 7));
+        assert_eq!(
+            ds.sample_at(&seq, 8).images,
+            images_chw(&ds.episodes[0], 20)
+        );
+        std::fs::remove_dir_all(&d).ok();
+    }
+
     fn rest_clock_dataset(name: &str, gripped: bool) -> (PathBuf, Dataset) {
         let d = dir(name);
         write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);

@@ -217,6 +217,11 @@ enum Command {
         /// `arm` (every stop); `gripped` counts only while the grippers hold something still
         #[arg(long, value_enum, num_args = 0..=1, default_missing_value = "arm", value_name = "KIND")]
         rest_clock: Option<RestClockKind>,
+        /// Cut every pause of the demonstrator (all leader joints still) to at most SECONDS
+        /// in the training data, as if the operator had moved on sooner: a pause's samples
+        /// otherwise teach "stay" on the observation that must then start the next motion
+        #[arg(long, value_name = "SECONDS", value_parser = parse_trim)]
+        trim_pauses: Option<f64>,
         /// Add the instruction's token to every action query of the decoder too, not only to
         /// the encoder's tokens, so each predicted action sees the instruction directly.
         /// Default: the config's (`cpu`: true, `paper`: false, as in the paper)
@@ -314,6 +319,16 @@ enum Command {
         #[arg(long, value_name = "FILE.csv")]
         trace: Option<PathBuf>,
     },
+}
+
+/// `train --trim-pauses`: a duration in seconds, zero or more.
+fn parse_trim(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!(
+            "{s:?}: give the longest pause to keep in seconds, e.g. 0.1 (0 drops every paused step)"
+        )),
+    }
 }
 
 /// `train --cameras`: camera names, or none.
@@ -438,6 +453,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             history_frames,
             elapsed_time,
             rest_clock,
+            trim_pauses,
             language_in_queries,
             velocity_noise,
             torque_noise,
@@ -488,6 +504,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 elapsed_time,
                 rest_clock: rest_clock.is_some(),
                 rest_clock_gripped: rest_clock == Some(RestClockKind::Gripped),
+                trim_pauses_s: trim_pauses,
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;
@@ -512,6 +529,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ds.len(true),
                 if ds.config.dabi { " (DABI ×10)" } else { "" }
             );
+            if let Some(trim) = ds.config.trim_pauses_s {
+                println!("pauses cut to {trim} s: {} steps dropped", ds.trimmed_steps);
+            }
             let stop = Arc::new(AtomicBool::new(false));
             {
                 let stop = stop.clone();

@@ -336,7 +336,7 @@ pub fn trace(
                 let mut cells = vec![
                     file.clone(),
                     format!("{:?}", ds.instructions[seq.instruction]),
-                    format!("{:.3}", t as f64 * e.ticks_per_frame as f64 / 1000.0),
+                    format!("{:.3}", seq.tick(e, t) as f64 * e.tick_period_s),
                 ];
                 for v in [&t0, &p0, &tk, &pk] {
                     cells.extend(v[..dof].iter().map(|x| format!("{x:.4}")));
