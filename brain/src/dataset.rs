@@ -95,7 +95,8 @@ pub struct DatasetConfig {
     /// Training data only: keep at most this much [s] of each pause of the demonstrator —
     /// a stretch where every leader joint is slower than [`REST_SPEED_RAD_S`] — and drop the
     /// rest of it, as if the operator had moved on sooner ([`kept_frames`]; a gripper whose
-    /// torque still ramps towards the pause's final grip keeps its steps). In a pause the
+    /// torque still ramps towards the pause's final grip keeps its steps, and the stillness
+    /// that ends an episode stays whole). In a pause the
     /// observation stands still while the time to the next motion runs down, so its samples
     /// teach "stay" on the very observation that must, a moment later, start the next
     /// motion. `None` keeps every step. Default `None`.
@@ -872,7 +873,8 @@ impl Dataset {
 /// frames at which every leader joint, grippers included, is slower than [`REST_SPEED_RAD_S`];
 /// of each it keeps the first `trim_s` and, after those, the frames at which some gripper's
 /// leader torque still differs by more than [`GRIP_SQUEEZE_NM`] from where it ends the pause
-/// (a squeeze still ramping up is part of the grip, not of the wait).
+/// (a squeeze still ramping up is part of the grip, not of the wait). The stillness that ends
+/// the sequence is kept whole: nothing follows it, so staying is the task's end, not a wait.
 pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -> Vec<usize> {
     let Some(trim_s) = trim_s else {
         return (0..len).collect();
@@ -897,7 +899,8 @@ pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -
         let end = (k..len).find(|&i| !still(i)).unwrap_or(len);
         let last = leader(end - 1);
         out.extend((k..end).filter(|&i| {
-            i < k + keep_steps
+            end == len
+                || i < k + keep_steps
                 || grippers
                     .iter()
                     .any(|&g| (leader(i)[2 * dof + g] - last[2 * dof + g]).abs() > GRIP_SQUEEZE_NM)
@@ -1364,6 +1367,11 @@ pub(crate) mod tests {
         let expect: Vec<usize> = (0..8).chain(20..30).collect();
         assert_eq!(kept_frames(e, 0, 30, Some(0.02)), expect);
         assert_eq!(kept_frames(e, 0, 30, None), (0..30).collect::<Vec<_>>());
+        // Cut off at frame 15, the pause ends the sequence and stays whole.
+        assert_eq!(
+            kept_frames(e, 0, 15, Some(0.02)),
+            (0..15).collect::<Vec<_>>()
+        );
         // A sequence over the kept frames skips the pause: a chunk that starts in it runs on
         // into the motion after it, and each step shows its own frame's images.
         let seq = Sequence {
