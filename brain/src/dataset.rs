@@ -284,6 +284,12 @@ impl Episode {
     pub fn ticks(&self) -> usize {
         self.follower.len() / self.state_dim().max(1)
     }
+
+    /// The joint tick of camera frame `frame` in the DABI sequence of phase `phase`:
+    /// `frame·r + phase`, clamped to the last tick.
+    pub fn tick_of(&self, frame: usize, phase: usize) -> usize {
+        (frame * self.ticks_per_frame + phase).min(self.ticks() - 1)
+    }
 }
 
 fn state_vector(js: &JointState, dof: usize, out: &mut Vec<f32>) -> Result<(), String> {
@@ -417,7 +423,7 @@ pub struct Sequence {
 impl Sequence {
     /// The episode's joint tick of step `t`: frame `k` of phase `p` is tick `k·r + p`.
     pub fn tick(&self, e: &Episode, t: usize) -> usize {
-        (self.frames[t] * e.ticks_per_frame + self.phase).min(e.ticks() - 1)
+        e.tick_of(self.frames[t], self.phase)
     }
 }
 
@@ -822,7 +828,8 @@ impl Dataset {
         self.norm.normalize_state(&mut state);
         let h = self.config.history_frames;
         if h > 0 {
-            let past = tick(t.saturating_sub(h)) * d;
+            // h camera frames ago in time (what serving keeps), even across a trimmed pause.
+            let past = e.tick_of(seq.frames[t].saturating_sub(h), seq.phase) * d;
             push_motion(
                 &mut state,
                 &e.follower[past..past + d],
@@ -883,7 +890,7 @@ pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -
     let dof = e.spec.dof();
     let grippers = e.spec.gripper_indices();
     let leader = |k: usize| {
-        let t = (k * e.ticks_per_frame + phase).min(e.ticks() - 1);
+        let t = e.tick_of(k, phase);
         &e.leader[t * d..(t + 1) * d]
     };
     let still = |k: usize| (0..dof).all(|j| leader(k)[dof + j].abs() < REST_SPEED_RAD_S);
