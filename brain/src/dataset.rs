@@ -1341,8 +1341,8 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
     }
 
-    /// A 300-tick recording loaded without DABI and with a rest clock (`gripped`: the
-    /// gripped rule), in its scratch folder.
+    /// A pause cut by `trim_pauses_s` keeps its first frames and those of a squeeze still
+    /// ramping; a pause that ends the sequence stays whole.
     #[test]
     fn trimmed_pauses_keep_their_start_and_the_squeeze_ramp() {
         let d = dir("trim");
@@ -1409,6 +1409,8 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
     }
 
+    /// A 300-tick recording loaded without DABI and with a rest clock (`gripped`: the
+    /// gripped rule), in its scratch folder.
     fn rest_clock_dataset(name: &str, gripped: bool) -> (PathBuf, Dataset) {
         let d = dir(name);
         write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
