@@ -413,14 +413,22 @@ pub struct Sequence {
     pub instruction: usize,
     /// Phase offset p (joint ticks).
     pub phase: usize,
-    /// Steps in this sequence (`frames.len()`).
-    pub len: usize,
     /// The episode's camera frame of each step: every frame, in order, unless
     /// [`DatasetConfig::trim_pauses_s`] dropped some.
     pub frames: Arc<[usize]>,
 }
 
 impl Sequence {
+    /// Steps in this sequence.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// No steps (the loader never keeps such a sequence).
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
     /// The episode's joint tick of step `t`: frame `k` of phase `p` is tick `k·r + p`.
     pub fn tick(&self, e: &Episode, t: usize) -> usize {
         e.tick_of(self.frames[t], self.phase)
@@ -681,7 +689,6 @@ impl Dataset {
                     episode: i,
                     instruction,
                     phase,
-                    len: frames.len(),
                     frames: frames.into(),
                 };
                 if val_episode[i] {
@@ -734,7 +741,7 @@ impl Dataset {
 
     /// Number of samples in a split: every step of every sequence.
     pub fn len(&self, val: bool) -> usize {
-        self.split(val).iter().map(|s| s.len).sum()
+        self.split(val).iter().map(Sequence::len).sum()
     }
 
     /// Whether a split is empty.
@@ -753,13 +760,13 @@ impl Dataset {
         let seqs = self.split(val);
         let mut seq = &seqs[0];
         for s in seqs {
-            if i < s.len {
+            if i < s.len() {
                 seq = s;
                 break;
             }
-            i -= s.len;
+            i -= s.len();
         }
-        self.sample_at(seq, i.min(seq.len - 1))
+        self.sample_at(seq, i.min(seq.len() - 1))
     }
 
     /// Indices (into [`Dataset::sample`] of a split) of the *grip transitions*: samples whose
@@ -807,13 +814,13 @@ impl Dataset {
         let mut base = 0;
         for seq in self.split(val) {
             let e = &self.episodes[seq.episode];
-            for t in 0..seq.len {
-                let last = (t + chunk - 1).min(seq.len - 1);
+            for t in 0..seq.len() {
+                let last = (t + chunk - 1).min(seq.len() - 1);
                 if keep(e, seq.tick(e, t) * d, seq.tick(e, last) * d) {
                     out.push(base + t);
                 }
             }
-            base += seq.len;
+            base += seq.len();
         }
         out
     }
@@ -853,10 +860,10 @@ impl Dataset {
         let mut actions = Vec::with_capacity(chunk * d);
         let mut action_pad = Vec::with_capacity(chunk);
         for k in t..t + chunk {
-            let (kk, pad) = if k < seq.len {
+            let (kk, pad) = if k < seq.len() {
                 (k, 0.0)
             } else {
-                (seq.len - 1, 1.0)
+                (seq.len() - 1, 1.0)
             };
             let mut a = e.leader[tick(kk) * d..(tick(kk) + 1) * d].to_vec();
             self.norm.normalize_action(&mut a, &state_raw);
@@ -1114,10 +1121,10 @@ fn normalization(
     for s in train {
         let e = &episodes[s.episode];
         let tick = |k: usize| s.tick(e, k);
-        for t in 0..s.len {
+        for t in 0..s.len() {
             let obs = &e.follower[tick(t) * d..(tick(t) + 1) * d];
             state.add(obs.iter().map(|&v| f64::from(v)));
-            for k in t..(t + config.chunk).min(s.len) {
+            for k in t..(t + config.chunk).min(s.len()) {
                 let a = &e.leader[tick(k) * d..(tick(k) + 1) * d];
                 action.add(
                     a.iter()
@@ -1385,13 +1392,13 @@ pub(crate) mod tests {
             episode: 0,
             instruction: 0,
             phase: 0,
-            len: expect.len(),
             frames: expect.clone().into(),
         };
         let sample = ds.sample_at(&seq, 7);
         let lead_theta0 = |frame: usize| {
             let e = &ds.episodes[0];
-            let mut a = e.leader[frame * 10 * sd..(frame * 10 + 1) * sd].to_vec();
+            let tick = e.tick_of(frame, 0);
+            let mut a = e.leader[tick * sd..(tick + 1) * sd].to_vec();
             ds.norm.normalize_action(&mut a, &sample.state_raw);
             a[0]
         };
@@ -1549,7 +1556,7 @@ pub(crate) mod tests {
         };
         let ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
         assert_eq!(ds.train.len(), 10);
-        assert!(ds.train.iter().all(|s| s.len == 30));
+        assert!(ds.train.iter().all(|s| s.len() == 30));
         assert_eq!(ds.len(false), 300);
         let seq = &ds.train[3];
         let s = ds.sample_at(seq, 7);

@@ -316,7 +316,7 @@ pub fn trace(
             .path
             .file_name()
             .map_or_else(String::new, |f| f.to_string_lossy().into_owned());
-        let ts: Vec<usize> = (0..seq.len).step_by(every.max(1)).collect();
+        let ts: Vec<usize> = (0..seq.len()).step_by(every.max(1)).collect();
         for part in ts.chunks(16) {
             let samples: Vec<Sample> = part.iter().map(|&t| ds.sample_at(seq, t)).collect();
             let batch = make_batch(ds, &samples, cache, device)?;

@@ -112,9 +112,8 @@ fn soft_and_strong_demonstrations_succeed_in_the_paper_bands() {
         // sponge friction 0.8: soft angle 1.00, strong 1.00 (0.99 over seeds 0–23), torque
         // 1.00 / 1.00. At friction 1.5 the halves crept round in the fingers and the strong
         // angle was 0.47 (ARCHITECTURE.md, "Sponge cell").
-        let angle_bound = 0.8;
         assert!(
-            angle >= angle_bound && torque >= 0.8,
+            angle >= 0.8 && torque >= 0.8,
             "{instruction}: angle {angle:.3}, torque {torque:.3} in band"
         );
     }
