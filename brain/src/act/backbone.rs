@@ -8,8 +8,8 @@ use candle_nn::VarBuilder;
 
 use super::config::Backbone;
 use super::layers::GroupNorm;
-use super::matmul::matmul;
-use super::ops::im2col;
+use super::matmul::{matmul, product_threads, split_map};
+use super::ops::{add_relu, channel_affine, im2col, max_pool_3x3_s2};
 
 /// Batch-norm epsilon (torchvision's default).
 const BN_EPS: f64 = 1e-5;
@@ -96,15 +96,13 @@ impl FrozenBatchNorm {
         })
     }
 
-    /// `(C, N, H, W) -> (C, N, H, W)` (channels first, so that the gradients of the
-    /// per-channel scale and shift are sums over the trailing dimensions: candle's fast path).
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let c = self.weight.dim(0)?;
+    /// `(C, N, H, W) -> (C, N, H, W)`, then a ReLU when `relu`: one pass
+    /// ([`channel_affine`]) with the per-channel scale and shift the statistics give.
+    fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         let inv_std = (self.running_var.clone() + BN_EPS)?.sqrt()?.recip()?;
         let scale = self.weight.mul(&inv_std)?;
         let shift = self.bias.sub(&self.running_mean.mul(&scale)?)?;
-        x.broadcast_mul(&scale.reshape((c, 1, 1, 1))?)?
-            .broadcast_add(&shift.reshape((c, 1, 1, 1))?)
+        channel_affine(x, &scale, &shift, relu)
     }
 }
 
@@ -124,9 +122,11 @@ impl Norm {
         })
     }
 
-    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+    /// The normalised map, then a ReLU when `relu`.
+    fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         match self {
-            Self::Frozen(n) => n.forward(x),
+            Self::Frozen(n) => n.forward(x, relu),
+            Self::Group(n) if relu => n.forward(x)?.relu(),
             Self::Group(n) => n.forward(x),
         }
     }
@@ -169,55 +169,14 @@ impl BasicBlock {
     }
 
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward(x)?)?.relu()?;
-        let y = self.bn2.forward(&self.conv2.forward(&y)?)?;
+        let y = self.bn1.forward(&self.conv1.forward(x)?, true)?;
+        let y = self.bn2.forward(&self.conv2.forward(&y)?, false)?;
         let shortcut = match &self.downsample {
-            Some((c, n)) => n.forward(&c.forward(x)?)?,
+            Some((c, n)) => n.forward(&c.forward(x)?, false)?,
             None => x.clone(),
         };
-        (y + shortcut)?.relu()
+        add_relu(&y, &shortcut)
     }
-}
-
-/// Every `stride`-th element of dimension `dim` starting at `start`, `n` of them (the
-/// dimension must hold at least `start + n·stride` elements). Built from narrow + reshape so
-/// it backpropagates.
-fn strided(
-    x: &Tensor,
-    dim: usize,
-    start: usize,
-    n: usize,
-    stride: usize,
-) -> candle_core::Result<Tensor> {
-    let x = x.narrow(dim, start, n * stride)?;
-    let mut shape = x.dims().to_vec();
-    shape[dim] = n;
-    shape.insert(dim + 1, stride);
-    x.reshape(shape)?.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)
-}
-
-/// torchvision's `MaxPool2d(kernel 3, stride 2, padding 1)` on non-negative input (after a
-/// ReLU, so zero padding equals −∞ padding), built from strided slices and `maximum` because
-/// candle's max-pool has no backward pass when kernel ≠ stride. `(N, C, H, W)` →
-/// `(N, C, ceil(H/2), ceil(W/2))`.
-pub(super) fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
-    let (_, _, h, w) = x.dims4()?;
-    let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
-    let x = x
-        .pad_with_zeros(2, 1, 2 * ho + 1 - h)?
-        .pad_with_zeros(3, 1, 2 * wo + 1 - w)?;
-    let mut out: Option<Tensor> = None;
-    for dy in 0..3 {
-        let rows = strided(&x, 2, dy, ho, 2)?;
-        for dx in 0..3 {
-            let t = strided(&rows, 3, dx, wo, 2)?;
-            out = Some(match out {
-                Some(o) => o.maximum(&t)?,
-                None => t,
-            });
-        }
-    }
-    out.ok_or_else(|| candle_core::Error::Msg("empty max-pool window".into()))
 }
 
 /// The image backbone: `(N, 3, H, W)` in `[0, 1]` → feature map `(N, F, h, w)`.
@@ -286,11 +245,27 @@ impl ImageBackbone {
 
     /// `(N, 3, H, W)` f32 in `[0, 1]` → `(N, F, h, w)`; ImageNet normalisation is applied first.
     /// Inside, feature maps are `(C, N, H, W)` (see [`Conv`]); the result is transposed back.
+    ///
+    /// With the products split over threads ([`split_map`]: a single robot's pass), each
+    /// image is a task of its own — images never mix in the backbone (frozen batch norm and
+    /// group norm both take per-image statistics), so the result is the same.
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let n = x.dim(0)?;
+        if n > 1 && product_threads() > 1 {
+            let images: Vec<usize> = (0..n).collect();
+            let maps = split_map(&images, product_threads(), |&i| {
+                self.forward_images(&x.narrow(0, i, 1)?)
+            })?;
+            return Tensor::cat(&maps, 0);
+        }
+        self.forward_images(x)
+    }
+
+    fn forward_images(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let x = x.to_dtype(DType::F32)?;
         let x = x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
         let x = x.transpose(0, 1)?;
-        let mut x = self.stem_norm.forward(&self.stem.forward(&x)?)?.relu()?;
+        let mut x = self.stem_norm.forward(&self.stem.forward(&x)?, true)?;
         if self.max_pool {
             x = max_pool_3x3_s2(&x)?;
         }

@@ -8,7 +8,7 @@
 // candle's convention: a `VarBuilder` is passed by value (it is a cheap handle).
 #![allow(clippy::needless_pass_by_value)]
 
-use super::matmul::matmul;
+use super::matmul::{matmul, split_map};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
@@ -175,8 +175,10 @@ impl Attention {
             Some(m) => Some(m.reshape((m.dim(0)?, 1, sk))?),
             None => None,
         };
-        let mut heads = Vec::with_capacity(self.heads);
-        for h in 0..self.heads {
+        // The heads are independent: side by side when the products are split over threads
+        // (a single robot's pass, `split_map`), each too small to split itself.
+        let head_ids: Vec<usize> = (0..self.heads).collect();
+        let mut heads = split_map(&head_ids, 1, |&h| {
             let qh = q.narrow(2, h * dh, dh)?;
             let kh = k.narrow(2, h * dh, dh)?;
             let vh = v.narrow(2, h * dh, dh)?;
@@ -187,8 +189,8 @@ impl Attention {
             }
             let attn = super::ops::softmax_last_dim(&scores)?;
             let attn = dropout(&attn, self.dropout, train)?;
-            heads.push(matmul(&attn, &vh)?);
-        }
+            matmul(&attn, &vh)
+        })?;
         // (B, Sq, D)
         let y = if heads.len() == 1 {
             heads.remove(0)

@@ -38,6 +38,39 @@ pub fn with_product_threads<T>(threads: usize, f: impl FnOnce() -> T) -> T {
     f()
 }
 
+/// How many threads each [`matmul`] on this thread is split over (1 outside
+/// [`with_product_threads`]).
+pub fn product_threads() -> usize {
+    PRODUCT_THREADS.get()
+}
+
+/// `f` of every item, in item order. Inside [`with_product_threads`] with more than one
+/// thread the items are tasks of the current rayon pool, each run with its products split
+/// over `inner` threads (`inner` ≤ the outer count; 1 for items too small to split): a
+/// single robot's pass thereby runs its independent pieces — the camera images through the
+/// backbone, the attention heads — side by side instead of one after the other, so that
+/// the work between the products (im2col, norms, softmax, copies) is shared by the cores
+/// too. Outside, a plain loop on this thread. A task draws any training noise from the
+/// stream of the thread that runs it, so graphs that train (with dropout) are not built
+/// in here; training splits its batch instead (`Act::loss_and_grads`).
+pub fn split_map<I: Sync, T: Send>(
+    items: &[I],
+    inner: usize,
+    f: impl Fn(&I) -> candle_core::Result<T> + Sync,
+) -> candle_core::Result<Vec<T>> {
+    use rayon::prelude::*;
+    let threads = PRODUCT_THREADS.get();
+    if threads <= 1 || items.len() <= 1 {
+        return items.iter().map(f).collect();
+    }
+    let inner = inner.clamp(1, threads);
+    items
+        .par_iter()
+        .with_max_len(1)
+        .map(|item| with_product_threads(inner, || f(item)))
+        .collect()
+}
+
 /// `a · b` for `(M, K) · (K, N)` or batched `(B, M, K) · (B, K, N)`; candle's own product
 /// unless this thread is inside [`with_product_threads`] with more than one thread.
 pub fn matmul(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {

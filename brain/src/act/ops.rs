@@ -14,6 +14,15 @@
 //! - [`group_norm`]: statistics, normalisation and the per-channel affine in one pass over
 //!   the channels-first map, its backward the closed-form group-norm gradient; composed, it
 //!   was two transposed copies each way and a dozen full-size temporaries.
+//! - [`channel_affine`]: a frozen batch norm's per-channel scale and shift (and the ReLU
+//!   after it) in one pass over the channels-first map, where the broadcasts were two passes
+//!   and a ReLU a third, each with its own backward.
+//! - [`add_relu`]: a residual connection and its ReLU in one pass (its backward one masked
+//!   copy, shared by both inputs), where candle's ReLU backward alone is a comparison, a
+//!   cast and a product over the whole map.
+//! - [`max_pool_3x3_s2`]: the ResNet stem's max-pool in one pass, its backward a scatter to
+//!   each window's maximum; composed, it was nine strided copies and eight `maximum`s, whose
+//!   backward passes built a zero-padded full-size gradient for every slice.
 //! - [`layer_norm`] and [`softmax_last_dim`]: one pass per row forward and backward, where
 //!   the compositions were about ten and five whole-tensor operations (and their backward
 //!   passes more). Measured (session 14, one thread, interleaved in one process): training
@@ -493,6 +502,340 @@ pub fn group_norm(
         .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
 }
 
+/// `x · scale[c] + shift[c]` over channels-first maps `(C, …)`, then a ReLU when `relu`: a
+/// frozen batch norm (and the activation after it) in one pass.
+#[derive(Debug, Clone, Copy)]
+struct ChannelAffine {
+    c: usize,
+    relu: bool,
+}
+
+impl ChannelAffine {
+    /// The `(C·M)` values as `C` planes of `M`, each with its channel's scale and shift.
+    fn planes<'a>(
+        &self,
+        x: &'a [f32],
+        scale: &'a [f32],
+        shift: &'a [f32],
+    ) -> impl Iterator<Item = (&'a [f32], f32, f32)> + 'a {
+        let m = x.len() / self.c.max(1);
+        x.chunks_exact(m.max(1))
+            .zip(scale.iter().zip(shift))
+            .map(|(p, (&a, &b))| (p, a, b))
+    }
+}
+
+impl CustomOp3 for ChannelAffine {
+    fn name(&self) -> &'static str {
+        "channel-affine"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (x, scale, shift) = three_f32((s1, l1), (s2, l2), (s3, l3), self.name())?;
+        let mut out = Vec::with_capacity(x.len());
+        for (plane, a, b) in self.planes(x, scale, shift) {
+            if self.relu {
+                out.extend(plane.iter().map(|&v| (v * a + b).max(0.0)));
+            } else {
+                out.extend(plane.iter().map(|&v| v * a + b));
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<Grads3> {
+        let params = Tensor::cat(&[scale, shift], 0)?;
+        let packed = x.apply_op3_no_bwd(&grad.contiguous()?, &params, &ChannelAffineGrad(*self))?;
+        unpack_norm_grads(&packed, x, scale)
+    }
+}
+
+/// The gradients of [`ChannelAffine`] from `(x, grad, [scale; shift])`, packed as
+/// `[dx, dscale (C), dshift (C)]`; the ReLU's mask is recomputed from `x`.
+struct ChannelAffineGrad(ChannelAffine);
+
+impl CustomOp3 for ChannelAffineGrad {
+    fn name(&self) -> &'static str {
+        "channel-affine-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let op = self.0;
+        let (x, dy, params) = three_f32((s1, l1), (s2, l2), (s3, l3), self.name())?;
+        let (scale, shift) = params.split_at(op.c);
+        let m = x.len() / op.c.max(1);
+        Ok(pack_norm_grads(x.len(), op.c, |dx, ds, db| {
+            for (c, (plane, a, b)) in op.planes(x, scale, shift).enumerate() {
+                let (mut sa, mut sb) = (0f32, 0f32);
+                let rows = dx[c * m..(c + 1) * m]
+                    .iter_mut()
+                    .zip(plane)
+                    .zip(&dy[c * m..]);
+                for ((d, &v), &g) in rows {
+                    let g = if op.relu && v * a + b <= 0.0 { 0.0 } else { g };
+                    *d = g * a;
+                    sa += g * v;
+                    sb += g;
+                }
+                ds[c] = sa;
+                db[c] = sb;
+            }
+        }))
+    }
+}
+
+/// `x · scale[c] + shift[c]` for channels-first `x` `(C, …)` and `scale`, `shift` `(C)`,
+/// followed by `max(·, 0)` when `relu`; one pass forward and one backward.
+pub fn channel_affine(
+    x: &Tensor,
+    scale: &Tensor,
+    shift: &Tensor,
+    relu: bool,
+) -> candle_core::Result<Tensor> {
+    let c = x.dim(0)?;
+    if scale.dims() != [c] || shift.dims() != [c] {
+        return Err(candle_core::Error::Msg(format!(
+            "channel affine: {c} channels with scale {:?} and shift {:?}",
+            scale.dims(),
+            shift.dims()
+        )));
+    }
+    x.contiguous()?.apply_op3(
+        &scale.contiguous()?,
+        &shift.contiguous()?,
+        ChannelAffine { c, relu },
+    )
+}
+
+/// `max(a + b, 0)` of two tensors of one shape: a residual connection and its ReLU.
+struct AddRelu;
+
+impl CustomOp2 for AddRelu {
+    fn name(&self) -> &'static str {
+        "add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let a = contiguous_f32(s1, l1, self.name())?;
+        let b = contiguous_f32(s2, l2, self.name())?;
+        let out = a.iter().zip(b).map(|(x, y)| (x + y).max(0.0)).collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _a: &Tensor,
+        _b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = res.apply_op2_no_bwd(&grad.contiguous()?, &ReluGrad)?;
+        Ok((Some(g.clone()), Some(g)))
+    }
+}
+
+/// The gradient through a ReLU from `(result, grad)`: `grad` where the result is positive.
+struct ReluGrad;
+
+impl CustomOp2 for ReluGrad {
+    fn name(&self) -> &'static str {
+        "relu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let y = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        let out = y
+            .iter()
+            .zip(g)
+            .map(|(&y, &g)| if y > 0.0 { g } else { 0.0 })
+            .collect();
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// `max(a + b, 0)` for `a`, `b` of one shape (a residual block's output), one pass forward
+/// and one backward.
+pub fn add_relu(a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+    if a.dims() != b.dims() {
+        return Err(candle_core::Error::Msg(format!(
+            "add-relu: shapes {:?} and {:?} differ",
+            a.dims(),
+            b.dims()
+        )));
+    }
+    a.contiguous()?.apply_op2(&b.contiguous()?, AddRelu)
+}
+
+/// Max-pooling with a 3×3 window, stride 2 and padding 1 (torchvision's ResNet stem) over
+/// planes `(…, H, W)` → `(…, ⌈H/2⌉, ⌈W/2⌉)`; the padding never wins (as −∞).
+#[derive(Debug, Clone, Copy)]
+struct MaxPool {
+    h: usize,
+    w: usize,
+}
+
+impl MaxPool {
+    fn out_hw(&self) -> (usize, usize) {
+        (self.h.div_ceil(2), self.w.div_ceil(2))
+    }
+
+    /// Calls `f(output index, input index of the window's maximum)` for every output of
+    /// `x`; the first maximum in row-major window order wins a tie (as PyTorch's).
+    fn for_each_argmax(&self, x: &[f32], mut f: impl FnMut(usize, usize)) {
+        let (h, w) = (self.h, self.w);
+        let (ho, wo) = self.out_hw();
+        let mut out = 0;
+        for (p, plane) in x.chunks_exact(h * w).enumerate() {
+            for oy in 0..ho {
+                let ys = (2 * oy).saturating_sub(1)..(2 * oy + 2).min(h);
+                for ox in 0..wo {
+                    let xs = (2 * ox).saturating_sub(1)..(2 * ox + 2).min(w);
+                    let mut best = ys.start * w + xs.start;
+                    for y in ys.clone() {
+                        for i in y * w + xs.start..y * w + xs.end {
+                            if plane[i] > plane[best] {
+                                best = i;
+                            }
+                        }
+                    }
+                    f(out, p * h * w + best);
+                    out += 1;
+                }
+            }
+        }
+    }
+}
+
+impl CustomOp1 for MaxPool {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-s2"
+    }
+
+    /// Separable: each input row's maxima over the window's three columns, then each
+    /// output row the maximum of three such rows — the same values as the full window's
+    /// maximum, in two passes the compiler vectorises (the backward's scan finds the argmax
+    /// itself).
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let (h, w) = (self.h, self.w);
+        let (ho, wo) = self.out_hw();
+        let planes = x.len() / (h * w);
+        let mut out = Vec::with_capacity(planes * ho * wo);
+        let mut rows = vec![0f32; h * wo];
+        for plane in x.chunks_exact(h * w) {
+            for (src, dst) in plane.chunks_exact(w).zip(rows.chunks_exact_mut(wo)) {
+                // Column window of output `ox`: 2·ox − 1 ..= 2·ox + 1, clipped.
+                dst[0] = src[0].max(src.get(1).copied().unwrap_or(f32::NEG_INFINITY));
+                for (ox, d) in dst.iter_mut().enumerate().skip(1) {
+                    let c = 2 * ox;
+                    let right = src.get(c + 1).copied().unwrap_or(f32::NEG_INFINITY);
+                    *d = src[c - 1].max(src[c]).max(right);
+                }
+            }
+            for oy in 0..ho {
+                let (lo, hi) = ((2 * oy).saturating_sub(1), (2 * oy + 2).min(h));
+                let start = out.len();
+                out.extend_from_slice(&rows[lo * wo..(lo + 1) * wo]);
+                for r in lo + 1..hi {
+                    let row = &rows[r * wo..(r + 1) * wo];
+                    for (o, &v) in out[start..].iter_mut().zip(row) {
+                        *o = o.max(v);
+                    }
+                }
+            }
+        }
+        let mut dims = l.dims().to_vec();
+        let r = dims.len();
+        dims[r - 2] = ho;
+        dims[r - 1] = wo;
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &MaxPoolGrad(*self),
+        )?))
+    }
+}
+
+/// The gradient of [`MaxPool`] from `(x, grad)`: each output's gradient added to the input
+/// position of its window's maximum.
+struct MaxPoolGrad(MaxPool);
+
+impl CustomOp2 for MaxPoolGrad {
+    fn name(&self) -> &'static str {
+        "max-pool-3x3-s2-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        let mut dx = vec![0f32; x.len()];
+        self.0.for_each_argmax(x, |o, i| dx[i] += g[o]);
+        Ok((CpuStorage::F32(dx), l1.shape().clone()))
+    }
+}
+
+/// torchvision's `MaxPool2d(kernel 3, stride 2, padding 1)` over the last two dimensions of
+/// `x` (`(…, H, W)` → `(…, ⌈H/2⌉, ⌈W/2⌉)`): one pass forward, its backward a scatter of each
+/// output's gradient to its window's (first) maximum.
+pub fn max_pool_3x3_s2(x: &Tensor) -> candle_core::Result<Tensor> {
+    let dims = x.dims();
+    if dims.len() < 2 || dims[dims.len() - 2] == 0 || dims[dims.len() - 1] == 0 {
+        return Err(candle_core::Error::Msg(format!(
+            "max-pool: planes (…, H, W) with H, W > 0, got {dims:?}"
+        )));
+    }
+    let op = MaxPool {
+        h: dims[dims.len() - 2],
+        w: dims[dims.len() - 1],
+    };
+    x.contiguous()?.apply_op1(op)
+}
+
 /// Layer norm over the last dimension of `(n, d)` rows, then `· weight + bias` (`(d)` each).
 #[derive(Debug, Clone, Copy)]
 struct LayerNormOp {
@@ -815,6 +1158,112 @@ mod tests {
                 "{name} gradient differs by {}",
                 max_diff(a, b)
             );
+        }
+        Ok(())
+    }
+
+    /// The per-channel affine (with and without its ReLU) against broadcasting, values and
+    /// the gradients of input, scale and shift.
+    #[test]
+    fn channel_affine_matches_broadcasting() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let (c, n, h, w) = (5, 2, 3, 4);
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?)?;
+        let a = Var::from_tensor(&Tensor::randn(1f32, 0.5, c, &dev)?)?;
+        let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, c, &dev)?)?;
+        let up = Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?;
+        for relu in [false, true] {
+            let ours = channel_affine(x.as_tensor(), a.as_tensor(), b.as_tensor(), relu)?;
+            let affine = x
+                .as_tensor()
+                .broadcast_mul(&a.as_tensor().reshape((c, 1, 1, 1))?)?
+                .broadcast_add(&b.as_tensor().reshape((c, 1, 1, 1))?)?;
+            let theirs = if relu { affine.relu()? } else { affine };
+            assert!(max_diff(&ours, &theirs) < 1e-6, "values, relu {relu}");
+            let ga = (&ours * &up)?.sum_all()?.backward()?;
+            let gb = (&theirs * &up)?.sum_all()?.backward()?;
+            for (name, v) in [("input", &x), ("scale", &a), ("shift", &b)] {
+                let (p, q) = (
+                    ga.get(v.as_tensor()).expect(name),
+                    gb.get(v.as_tensor()).expect(name),
+                );
+                assert_eq!(p.dims(), q.dims(), "{name}");
+                assert!(max_diff(p, q) < 1e-4, "{name} gradient, relu {relu}");
+            }
+        }
+        Ok(())
+    }
+
+    /// The residual ReLU against `(a + b).relu()`, values and both gradients.
+    #[test]
+    fn add_relu_matches_primitives() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let a = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 2, 3, 5), &dev)?)?;
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 2, 3, 5), &dev)?)?;
+        let up = Tensor::randn(0f32, 1.0, (4, 2, 3, 5), &dev)?;
+        let ours = add_relu(a.as_tensor(), b.as_tensor())?;
+        let theirs = (a.as_tensor() + b.as_tensor())?.relu()?;
+        assert!(max_diff(&ours, &theirs) < 1e-7, "values");
+        let ga = (&ours * &up)?.sum_all()?.backward()?;
+        let gb = (&theirs * &up)?.sum_all()?.backward()?;
+        for v in [&a, &b] {
+            let (p, q) = (
+                ga.get(v.as_tensor()).expect("gradient"),
+                gb.get(v.as_tensor()).expect("gradient"),
+            );
+            assert!(max_diff(p, q) < 1e-7, "gradient");
+        }
+        assert!(add_relu(a.as_tensor(), &up.narrow(0, 0, 2)?).is_err());
+        Ok(())
+    }
+
+    /// Max-pooling against its composition from strided slices and `maximum` (the
+    /// backbone's implementation before this op), values and gradients, on positive input
+    /// (no ties, and zero padding then equals −∞ padding), even and odd sides.
+    #[test]
+    fn max_pool_matches_strided_maxima_values_and_gradients() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        for (h, w) in [(6, 8), (7, 5), (1, 3)] {
+            let x = Var::from_tensor(&(Tensor::rand(0f32, 1.0, (3, 2, h, w), &dev)? + 0.1)?)?;
+            let ours = max_pool_3x3_s2(x.as_tensor())?;
+            let (ho, wo) = (h.div_ceil(2), w.div_ceil(2));
+            let padded = x
+                .as_tensor()
+                .pad_with_zeros(2, 1, 2 * ho + 1 - h)?
+                .pad_with_zeros(3, 1, 2 * wo + 1 - w)?;
+            let mut theirs: Option<Tensor> = None;
+            for dy in 0..3 {
+                for dx in 0..3 {
+                    let mut rows = Vec::new();
+                    for oy in 0..ho {
+                        let mut cols = Vec::new();
+                        for ox in 0..wo {
+                            cols.push(padded.narrow(2, 2 * oy + dy, 1)?.narrow(
+                                3,
+                                2 * ox + dx,
+                                1,
+                            )?);
+                        }
+                        rows.push(Tensor::cat(&cols, 3)?);
+                    }
+                    let t = Tensor::cat(&rows, 2)?;
+                    theirs = Some(match theirs {
+                        Some(o) => o.maximum(&t)?,
+                        None => t,
+                    });
+                }
+            }
+            let theirs = theirs.expect("nine windows");
+            assert_eq!(ours.dims(), theirs.dims(), "{h}×{w}");
+            assert!(max_diff(&ours, &theirs) < 1e-7, "values {h}×{w}");
+            let up = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
+            let ga = (&ours * &up)?.sum_all()?.backward()?;
+            let gb = (&theirs * &up)?.sum_all()?.backward()?;
+            let (p, q) = (
+                ga.get(x.as_tensor()).expect("gradient"),
+                gb.get(x.as_tensor()).expect("gradient"),
+            );
+            assert!(max_diff(p, q) < 1e-6, "gradient {h}×{w}");
         }
         Ok(())
     }

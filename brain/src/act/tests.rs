@@ -590,10 +590,11 @@ fn adamw_overfits_a_fixed_batch() {
 #[test]
 fn max_pool_matches_candle_forward() {
     // candle's max-pool has no backward when kernel ≠ stride; ours must equal its forward
-    // on zero-padded non-negative input, for even and odd sizes.
+    // on zero-padded non-negative input (where zero padding is −∞ padding), for even and
+    // odd sizes.
     for (h, w) in [(8, 8), (7, 5)] {
         let x = det(&[1, 2, h, w], 0.2).relu().unwrap();
-        let ours = backbone::max_pool_3x3_s2(&x).unwrap();
+        let ours = super::ops::max_pool_3x3_s2(&x).unwrap();
         let ho = h.div_ceil(2);
         let wo = w.div_ceil(2);
         let padded = x
