@@ -210,8 +210,15 @@ impl CustomOp1 for Col2Im {
         m.for_each_segment(|seg| {
             let Some(i0) = seg.input else { return };
             let src = &g[seg.out + seg.lo..seg.out + seg.hi];
-            for (j, v) in src.iter().enumerate() {
-                out[i0 + j * st] += v;
+            if st == 1 {
+                // Contiguous on both sides: a loop the compiler vectorises.
+                for (o, v) in out[i0..i0 + src.len()].iter_mut().zip(src) {
+                    *o += v;
+                }
+            } else {
+                for (j, v) in src.iter().enumerate() {
+                    out[i0 + j * st] += v;
+                }
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((m.c, m.n, m.h, m.w))))
