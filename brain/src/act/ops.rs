@@ -637,6 +637,26 @@ pub fn channel_affine(
     )
 }
 
+/// `f` of the two contiguous inputs' elements, pairwise, shaped as the first.
+fn zip_map(
+    (s1, l1): (&CpuStorage, &Layout),
+    (s2, l2): (&CpuStorage, &Layout),
+    op: &str,
+    f: impl Fn(f32, f32) -> f32,
+) -> candle_core::Result<(CpuStorage, Shape)> {
+    let a = contiguous_f32(s1, l1, op)?;
+    let b = contiguous_f32(s2, l2, op)?;
+    if a.len() != b.len() {
+        return Err(candle_core::Error::Msg(format!(
+            "{op}: {} and {} elements",
+            a.len(),
+            b.len()
+        )));
+    }
+    let out = a.iter().zip(b).map(|(&x, &y)| f(x, y)).collect();
+    Ok((CpuStorage::F32(out), l1.shape().clone()))
+}
+
 /// `max(a + b, 0)` of two tensors of one shape: a residual connection and its ReLU.
 struct AddRelu;
 
@@ -652,10 +672,7 @@ impl CustomOp2 for AddRelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let a = contiguous_f32(s1, l1, self.name())?;
-        let b = contiguous_f32(s2, l2, self.name())?;
-        let out = a.iter().zip(b).map(|(x, y)| (x + y).max(0.0)).collect();
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), self.name(), |a, b| (a + b).max(0.0))
     }
 
     fn bwd(
@@ -685,14 +702,9 @@ impl CustomOp2 for ReluGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let y = contiguous_f32(s1, l1, self.name())?;
-        let g = contiguous_f32(s2, l2, self.name())?;
-        let out = y
-            .iter()
-            .zip(g)
-            .map(|(&y, &g)| if y > 0.0 { g } else { 0.0 })
-            .collect();
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        zip_map((s1, l1), (s2, l2), self.name(), |y, g| {
+            if y > 0.0 { g } else { 0.0 }
+        })
     }
 }
 
