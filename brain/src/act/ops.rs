@@ -1213,6 +1213,28 @@ mod tests {
         Ok(())
     }
 
+    /// A tie (a zero map after a ReLU, the common case) sends each output's gradient to
+    /// its window's first position in row-major order, as PyTorch's max-pool does: on a 4×4
+    /// plane of zeros the 2×2 outputs' windows start at (0, 0), (0, 1), (1, 0), (1, 1).
+    #[test]
+    fn max_pool_ties_go_to_the_windows_first_maximum() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::zeros((1, 1, 4, 4), DType::F32, &dev)?)?;
+        let up = Tensor::new(&[[[[1f32, 2.0], [3.0, 4.0]]]], &dev)?;
+        let grads = (max_pool_3x3_s2(x.as_tensor())? * &up)?
+            .sum_all()?
+            .backward()?;
+        let g = grads.get(x.as_tensor()).expect("gradient");
+        let expect = [
+            [1f32, 2.0, 0.0, 0.0],
+            [3.0, 4.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0],
+            [0.0, 0.0, 0.0, 0.0],
+        ];
+        assert_eq!(g.reshape((4, 4))?.to_vec2::<f32>()?, expect);
+        Ok(())
+    }
+
     /// The residual ReLU against `(a + b).relu()`, values and both gradients.
     #[test]
     fn add_relu_matches_primitives() -> candle_core::Result<()> {
