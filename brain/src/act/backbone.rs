@@ -10,6 +10,19 @@ use super::config::Backbone;
 use super::layers::GroupNorm;
 use super::matmul::{matmul, product_threads, split_map};
 use super::ops::{add_relu, channel_affine, im2col, max_pool_3x3_s2};
+use super::winograd::conv3x3;
+
+/// Whether a 3×3 stride-1 convolution over `(C, N, H, W)` is faster as Winograd's
+/// ([`conv3x3`]) than as im2col's: its 16 products are `(K × C) · (C × T)` with `T` the
+/// 2×2 tiles, and its weight transform costs `16·K·C` whatever the map's size, so it pays
+/// for wide channels over many tiles. Measured (one thread, forward / forward + backward):
+/// ResNet-18's layer 1 (64 channels, 60×80) 7.2 / 27.8 → 5.0 / 16.1 ms for one image and
+/// 90 / 790 → 66 / 250 ms for 12, layer 4 (512, 8×10: 20 tiles) 5.8 / 23.6 → 10.6 / 41.2 ms
+/// for one image but 67 / 187 → 33 / 121 ms for 12; the narrow CNN's 16–64 channels about
+/// even.
+fn winograd_pays(c: usize, n: usize, h: usize, w: usize) -> bool {
+    c >= 64 && n * h.div_ceil(2) * w.div_ceil(2) >= 128
+}
 
 /// Batch-norm epsilon (torchvision's default).
 const BN_EPS: f64 = 1e-5;
@@ -21,7 +34,8 @@ const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// A 2-D convolution without bias, computed as im2col ([`im2col`]: one pass over the input,
 /// padding included) times the `(C_out, C_in·k·k)` weight matrix: one GEMM forward, and a
 /// backward pass of GEMMs and one col2im. Measured faster than candle's `conv2d`, whose CPU
-/// backward runs a direct transposed convolution. The weight is `(C_out, C_in, k, k)` under
+/// backward runs a direct transposed convolution. A 3×3 stride-1 convolution over wide maps
+/// is Winograd's instead ([`conv3x3`], [`winograd_pays`]): 2.25× fewer multiplies. The weight is `(C_out, C_in, k, k)` under
 /// `weight`, as torchvision stores it.
 #[derive(Debug, Clone)]
 struct Conv {
@@ -62,6 +76,9 @@ impl Conv {
             return Err(candle_core::Error::Msg(format!(
                 "convolution takes {wcin} channels, got {cin}"
             )));
+        }
+        if (k, self.stride, self.padding) == (3, 1, 1) && winograd_pays(cin, n, h, w) {
+            return conv3x3(x, &self.weight);
         }
         let ho = (h + 2 * self.padding - k) / self.stride + 1;
         let wo = (w + 2 * self.padding - k) / self.stride + 1;
@@ -291,23 +308,32 @@ mod conv_tests {
 
     use super::conv;
 
-    /// The im2col convolution equals candle's direct `conv2d` (same weight), for the kernel
-    /// sizes, strides and paddings the backbones use, on odd and even sides.
+    /// The backbone's convolution (im2col, or Winograd's where it pays) equals candle's
+    /// direct `conv2d` (same weight), for the kernel sizes, strides and paddings the
+    /// backbones use, on odd and even sides.
     #[test]
     fn im2col_conv_matches_candle_conv2d() -> candle_core::Result<()> {
         let dev = Device::Cpu;
-        for &(k, s, p, h, w) in &[
-            (3, 1, 1, 9, 8),
-            (3, 2, 1, 9, 8),
-            (3, 2, 1, 8, 8),
-            (1, 2, 0, 9, 7),
-            (1, 1, 0, 5, 5),
-            (7, 2, 3, 17, 12),
+        // The last two take Winograd's path (64 channels, 128 tiles), even and odd sides.
+        for &(cin, k, s, p, h, w) in &[
+            (3, 3, 1, 1, 9, 8),
+            (3, 3, 2, 1, 9, 8),
+            (3, 3, 2, 1, 8, 8),
+            (3, 1, 2, 0, 9, 7),
+            (3, 1, 1, 0, 5, 5),
+            (3, 7, 2, 3, 17, 12),
+            (64, 3, 1, 1, 16, 16),
+            (64, 3, 1, 1, 15, 17),
         ] {
+            assert_eq!(
+                super::winograd_pays(cin, 2, h, w),
+                cin == 64,
+                "{cin} channels {h}×{w}"
+            );
             let vm = VarMap::new();
             let vb = VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev);
-            let c = conv(3, 4, k, s, p, vb.pp("c"))?;
-            let x = Tensor::randn(0f32, 1.0, (2, 3, h, w), &dev)?;
+            let c = conv(cin, 4, k, s, p, vb.pp("c"))?;
+            let x = Tensor::randn(0f32, 1.0, (2, cin, h, w), &dev)?;
             let ours = c.forward(&x.transpose(0, 1)?)?.transpose(0, 1)?;
             let theirs = x.conv2d(&c.weight, p, s, 1, 1)?;
             assert_eq!(ours.dims(), theirs.dims(), "k {k} s {s} p {p} {h}×{w}");

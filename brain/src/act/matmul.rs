@@ -143,33 +143,47 @@ impl CustomOp2 for Product {
             ));
         }
         let mut out = vec![0f32; ba * m * n];
+        // Batch `i`'s product into `o` (its `m·n` outputs), split over `par`.
+        let product = |i: usize, o: &mut [f32], par: gemm::Parallelism| {
+            // SAFETY: the bounds check above covers every element of both operands that
+            // gemm reads; `o` is batch `i`'s `m·n` outputs, written row-major (row stride n,
+            // column stride 1), and nothing else aliases it.
+            unsafe {
+                gemm::gemm(
+                    m,
+                    n,
+                    k,
+                    o.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    a.as_ptr().add(l1.start_offset() + i * a_bs),
+                    a_cs,
+                    a_rs,
+                    b.as_ptr().add(l2.start_offset() + i * b_bs),
+                    b_cs,
+                    b_rs,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    par,
+                );
+            }
+        };
         if !empty {
-            for i in 0..ba {
-                // SAFETY: the bounds check above covers every element of both operands that
-                // gemm reads; `out` holds `ba·m·n` elements, batch `i` the `m·n` from `i·m·n`,
-                // written row-major (row stride n, column stride 1); nothing else aliases it.
-                unsafe {
-                    gemm::gemm(
-                        m,
-                        n,
-                        k,
-                        out.as_mut_ptr().add(i * m * n),
-                        1,
-                        n as isize,
-                        false,
-                        a.as_ptr().add(l1.start_offset() + i * a_bs),
-                        a_cs,
-                        a_rs,
-                        b.as_ptr().add(l2.start_offset() + i * b_bs),
-                        b_cs,
-                        b_rs,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::Rayon(self.threads),
-                    );
+            if ba >= self.threads {
+                // As many independent products as threads (Winograd's 16): whole products
+                // side by side, each on one thread, instead of each split with a barrier
+                // per block.
+                use rayon::prelude::*;
+                out.par_chunks_mut(m * n)
+                    .enumerate()
+                    .for_each(|(i, o)| product(i, o, gemm::Parallelism::None));
+            } else {
+                for (i, o) in out.chunks_mut(m * n).enumerate() {
+                    product(i, o, gemm::Parallelism::Rayon(self.threads));
                 }
             }
         }

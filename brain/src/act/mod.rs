@@ -8,9 +8,8 @@
 //! - A transformer decoder with `chunk` learned queries and a linear action head.
 //! - Loss: L1 on the normalised action chunk, padded positions excluded, plus β·KL.
 //!
-//! Everything trained uses differentiable operations only (candle primitives, max-pool from
-//! slices, and custom ops with their own backward passes for im2col, layer norm, softmax and
-//! group norm): some fused candle ops silently detach the graph, and a unit test checks that
+//! Everything trained uses differentiable operations only (candle primitives and custom ops
+//! with their own backward passes: im2col, Winograd's transforms, norms, softmax, max-pool): some fused candle ops silently detach the graph, and a unit test checks that
 //! every trainable parameter receives a non-zero gradient.
 //!
 //! Usage:
@@ -36,6 +35,7 @@ mod ops;
 mod parallel;
 pub mod rng;
 mod transformer;
+mod winograd;
 
 #[cfg(test)]
 mod tests;
