@@ -1089,7 +1089,7 @@ mod tests {
 
     use super::*;
 
-    use crate::act::tests::max_abs_diff as max_diff;
+    use crate::act::tests::{assert_same_gradients, max_abs_diff as max_diff};
 
     /// im2col against the primitive composition: padding, strided windows, stacking; and
     /// its gradient against that composition's gradient, on odd and even sides.
@@ -1128,14 +1128,8 @@ mod tests {
             let theirs = Tensor::stack(&windows, 1)?.reshape((3 * k * k, 2 * ho * wo))?;
             assert_eq!(ours.dims(), theirs.dims());
             assert!(max_diff(&ours, &theirs) < 1e-6, "values k {k} s {s} p {p}");
-            let weight = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
-            let g_ours = (&ours * &weight)?.sum_all()?.backward()?;
-            let g_theirs = (&theirs * &weight)?.sum_all()?.backward()?;
-            let (a, b) = (
-                g_ours.get(x.as_tensor()).expect("gradient"),
-                g_theirs.get(x.as_tensor()).expect("gradient"),
-            );
-            assert!(max_diff(a, b) < 1e-5, "gradients k {k} s {s} p {p}");
+            let what = format!("k {k} s {s} p {p}");
+            assert_same_gradients(&ours, &theirs, &[("input", &x)], 1e-5, &what)?;
         }
         Ok(())
     }
@@ -1167,22 +1161,8 @@ mod tests {
             .broadcast_mul(&wt.as_tensor().reshape((c, 1, 1, 1))?)?
             .broadcast_add(&bs.as_tensor().reshape((c, 1, 1, 1))?)?;
         assert!(max_diff(&ours, &theirs) < 1e-5, "values");
-        let up = Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?;
-        let ga = (&ours * &up)?.sum_all()?.backward()?;
-        let gb = (&theirs * &up)?.sum_all()?.backward()?;
-        for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bs)] {
-            let (a, b) = (
-                ga.get(v.as_tensor()).expect(name),
-                gb.get(v.as_tensor()).expect(name),
-            );
-            assert_eq!(a.dims(), b.dims(), "{name}");
-            assert!(
-                max_diff(a, b) < 1e-4,
-                "{name} gradient differs by {}",
-                max_diff(a, b)
-            );
-        }
-        Ok(())
+        let vars = [("input", &x), ("weight", &wt), ("bias", &bs)];
+        assert_same_gradients(&ours, &theirs, &vars, 1e-4, "group norm")
     }
 
     /// The per-channel affine (with and without its ReLU) against broadcasting, values and
@@ -1194,7 +1174,6 @@ mod tests {
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?)?;
         let a = Var::from_tensor(&Tensor::randn(1f32, 0.5, c, &dev)?)?;
         let b = Var::from_tensor(&Tensor::randn(0f32, 0.5, c, &dev)?)?;
-        let up = Tensor::randn(0f32, 1.0, (c, n, h, w), &dev)?;
         for relu in [false, true] {
             let ours = channel_affine(x.as_tensor(), a.as_tensor(), b.as_tensor(), relu)?;
             let affine = x
@@ -1203,16 +1182,8 @@ mod tests {
                 .broadcast_add(&b.as_tensor().reshape((c, 1, 1, 1))?)?;
             let theirs = if relu { affine.relu()? } else { affine };
             assert!(max_diff(&ours, &theirs) < 1e-6, "values, relu {relu}");
-            let ga = (&ours * &up)?.sum_all()?.backward()?;
-            let gb = (&theirs * &up)?.sum_all()?.backward()?;
-            for (name, v) in [("input", &x), ("scale", &a), ("shift", &b)] {
-                let (p, q) = (
-                    ga.get(v.as_tensor()).expect(name),
-                    gb.get(v.as_tensor()).expect(name),
-                );
-                assert_eq!(p.dims(), q.dims(), "{name}");
-                assert!(max_diff(p, q) < 1e-4, "{name} gradient, relu {relu}");
-            }
+            let vars = [("input", &x), ("scale", &a), ("shift", &b)];
+            assert_same_gradients(&ours, &theirs, &vars, 1e-4, &format!("relu {relu}"))?;
         }
         Ok(())
     }
@@ -1249,15 +1220,7 @@ mod tests {
         let ours = add_relu(a.as_tensor(), b.as_tensor())?;
         let theirs = (a.as_tensor() + b.as_tensor())?.relu()?;
         assert!(max_diff(&ours, &theirs) < 1e-7, "values");
-        let ga = (&ours * &up)?.sum_all()?.backward()?;
-        let gb = (&theirs * &up)?.sum_all()?.backward()?;
-        for v in [&a, &b] {
-            let (p, q) = (
-                ga.get(v.as_tensor()).expect("gradient"),
-                gb.get(v.as_tensor()).expect("gradient"),
-            );
-            assert!(max_diff(p, q) < 1e-7, "gradient");
-        }
+        assert_same_gradients(&ours, &theirs, &[("a", &a), ("b", &b)], 1e-7, "add_relu")?;
         assert!(add_relu(a.as_tensor(), &up.narrow(0, 0, 2)?).is_err());
         Ok(())
     }
@@ -1301,14 +1264,8 @@ mod tests {
             let theirs = theirs.expect("nine windows");
             assert_eq!(ours.dims(), theirs.dims(), "{h}×{w}");
             assert!(max_diff(&ours, &theirs) < 1e-7, "values {h}×{w}");
-            let up = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
-            let ga = (&ours * &up)?.sum_all()?.backward()?;
-            let gb = (&theirs * &up)?.sum_all()?.backward()?;
-            let (p, q) = (
-                ga.get(x.as_tensor()).expect("gradient"),
-                gb.get(x.as_tensor()).expect("gradient"),
-            );
-            assert!(max_diff(p, q) < 1e-6, "gradient {h}×{w}");
+            let what = format!("{h}×{w}");
+            assert_same_gradients(&ours, &theirs, &[("input", &x)], 1e-6, &what)?;
         }
         Ok(())
     }
@@ -1319,7 +1276,6 @@ mod tests {
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 4), &dev)?)?;
         let v = Var::from_tensor(&Tensor::randn(0f32, 1.0, 4, &dev)?)?;
-        let w = Tensor::randn(0f32, 1.0, (2, 3, 4), &dev)?;
         for (ours, theirs) in [
             (
                 add_rows(x.as_tensor(), v.as_tensor())?,
@@ -1331,13 +1287,7 @@ mod tests {
             ),
         ] {
             assert!(max_diff(&ours, &theirs) < 1e-6);
-            let ga = (&ours * &w)?.sum_all()?.backward()?;
-            let gb = (&theirs * &w)?.sum_all()?.backward()?;
-            for t in [x.as_tensor(), v.as_tensor()] {
-                let (a, b) = (ga.get(t).expect("gradient"), gb.get(t).expect("gradient"));
-                assert_eq!(a.dims(), b.dims());
-                assert!(max_diff(a, b) < 1e-5);
-            }
+            assert_same_gradients(&ours, &theirs, &[("x", &x), ("v", &v)], 1e-5, "row op")?;
         }
         Ok(())
     }
@@ -1358,27 +1308,11 @@ mod tests {
             .broadcast_mul(wt.as_tensor())?
             .broadcast_add(bs.as_tensor())?;
         assert!(max_diff(&ours, &theirs) < 1e-5, "layer norm values");
-        let up = Tensor::randn(0f32, 1.0, (3, 5, 7), &dev)?;
-        let ga = (&ours * &up)?.sum_all()?.backward()?;
-        let gb = (&theirs * &up)?.sum_all()?.backward()?;
-        for (name, v) in [("input", &x), ("weight", &wt), ("bias", &bs)] {
-            let (a, b) = (
-                ga.get(v.as_tensor()).expect(name),
-                gb.get(v.as_tensor()).expect(name),
-            );
-            assert_eq!(a.dims(), b.dims(), "{name}");
-            assert!(max_diff(a, b) < 1e-4, "layer norm {name} gradient");
-        }
+        let vars = [("input", &x), ("weight", &wt), ("bias", &bs)];
+        assert_same_gradients(&ours, &theirs, &vars, 1e-4, "layer norm")?;
         let ours = softmax_last_dim(x.as_tensor())?;
         let theirs = candle_nn::ops::softmax(x.as_tensor(), candle_core::D::Minus1)?;
         assert!(max_diff(&ours, &theirs) < 1e-6, "softmax values");
-        let ga = (&ours * &up)?.sum_all()?.backward()?;
-        let gb = (&theirs * &up)?.sum_all()?.backward()?;
-        let (a, b) = (
-            ga.get(x.as_tensor()).expect("gradient"),
-            gb.get(x.as_tensor()).expect("gradient"),
-        );
-        assert!(max_diff(a, b) < 1e-5, "softmax gradient");
-        Ok(())
+        assert_same_gradients(&ours, &theirs, &[("input", &x)], 1e-5, "softmax")
     }
 }

@@ -92,6 +92,32 @@ pub(super) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
+/// Backpropagates `Σ ours ∘ up` and `Σ theirs ∘ up` for one random weighting `up` and
+/// asserts that each named variable gets the same gradient from both (shape, and elements
+/// within `tol`): how the custom ops' tests check a hand-written backward pass against the
+/// composition it replaces.
+pub(super) fn assert_same_gradients(
+    ours: &Tensor,
+    theirs: &Tensor,
+    vars: &[(&str, &candle_core::Var)],
+    tol: f32,
+    what: &str,
+) -> candle_core::Result<()> {
+    let up = Tensor::randn(0f32, 1.0, ours.dims(), ours.device())?;
+    let ga = (ours * &up)?.sum_all()?.backward()?;
+    let gb = (theirs * &up)?.sum_all()?.backward()?;
+    for (name, v) in vars {
+        let (p, q) = (
+            ga.get(v.as_tensor()).expect(name),
+            gb.get(v.as_tensor()).expect(name),
+        );
+        assert_eq!(p.dims(), q.dims(), "{what}: {name} gradient's shape");
+        let d = max_abs_diff(p, q);
+        assert!(d < tol, "{what}: {name} gradient differs by {d}");
+    }
+    Ok(())
+}
+
 #[test]
 fn forward_shapes_with_and_without_language() {
     for lang in [8, 0] {

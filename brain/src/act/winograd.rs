@@ -15,6 +15,11 @@
 //! (the transposed matrices, the input's tiles scattered back where they overlap), and the
 //! product's backward is the usual pair of products, so training runs the same 2.25× fewer
 //! multiplies; the gradients are exactly those of the convolution, up to rounding.
+//!
+//! Where it is used, and why there only: `backbone::winograd_pays` (wide channels over many
+//! tiles; the weight transform's cost does not shrink with the map). Measured on the
+//! `paper` config (two workers, one process alternating with and without it): a training
+//! step 10.3 → 9.3 s, inference at batch 8 2.72 → 2.54 s, at batch 1 within the noise.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 
@@ -174,7 +179,7 @@ impl Transform {
     }
 
     fn shape(&self) -> Shape {
-        let (forward, tiles) = match self.stage {
+        let (forward, adjoint) = match self.stage {
             Stage::Input(t) => (
                 Shape::from((16, t.c, t.count())),
                 Shape::from((t.c, t.n, t.h, t.w)),
@@ -185,7 +190,7 @@ impl Transform {
                 Shape::from((16, t.c, t.count())),
             ),
         };
-        if self.adjoint { tiles } else { forward }
+        if self.adjoint { adjoint } else { forward }
     }
 
     fn run(&self, src: &[f32]) -> Vec<f32> {
@@ -240,8 +245,8 @@ impl CustomOp1 for Transform {
 }
 
 /// The tiles row by row, each tile row's transform separated into a pass down the columns
-/// (element-wise over the row) and one along it, so that every inner loop runs over a
-/// contiguous row: `f(plane, ty, index)` for the plane's offset in the map, the tile row
+/// (element-wise over the row) and one along it, so that every inner loop runs over
+/// contiguous rows: `f(plane, ty, index)` for the plane's offset in the map, the tile row
 /// and the index `c·T + t` of its first tile in a transformed `(16, C, T)` matrix.
 fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
     let (th, tw) = t.grid();
@@ -250,6 +255,37 @@ fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
             f(plane * t.h * t.w, ty, (plane * th + ty) * tw);
         }
     }
+}
+
+/// `f` down every column of the `I` rows of `src` (each `width` long) into the `O` rows of
+/// `dst`.
+fn down<const I: usize, const O: usize>(
+    src: &[f32],
+    dst: &mut [f32],
+    width: usize,
+    f: impl Fn([f32; I]) -> [f32; O],
+) {
+    let src: [&[f32]; I] = std::array::from_fn(|i| &src[i * width..(i + 1) * width]);
+    for (col, v) in f_columns(&src, width, &f).enumerate() {
+        for (o, val) in v.into_iter().enumerate() {
+            dst[o * width + col] = val;
+        }
+    }
+}
+
+/// `f` of every column of the rows `src`, in column order.
+fn f_columns<'a, const I: usize, const O: usize>(
+    src: &'a [&'a [f32]; I],
+    width: usize,
+    f: &'a impl Fn([f32; I]) -> [f32; O],
+) -> impl Iterator<Item = [f32; O]> + 'a {
+    (0..width).map(move |col| f(std::array::from_fn(|i| src[i][col])))
+}
+
+/// The 4 rows `4i .. 4i + 4` of a transformed `(16, ·, T)` matrix (`stride` apart), each
+/// from column `index`, `len` long.
+fn tile_rows(m: &[f32], stride: usize, i: usize, index: usize, len: usize) -> [&[f32]; 4] {
+    std::array::from_fn(|j| &m[(4 * i + j) * stride + index..][..len])
 }
 
 /// `(C, N, H, W)` → `(16, C, T)`: `Bᵀ d B` of every 4×4 input tile (rows `2ty − 1 ..
@@ -261,7 +297,7 @@ fn input(t: Tiles, x: &[f32]) -> Vec<f32> {
     let stride = t.c * t.count();
     let mut v = vec![0f32; 16 * stride];
     let mut rows = vec![0f32; 4 * pw];
-    let mut down = vec![0f32; 4 * pw];
+    let mut cols = vec![0f32; 4 * pw];
     for_each_tile_row(t, |plane, ty, index| {
         for (i, row) in rows.chunks_exact_mut(pw).enumerate() {
             row.fill(0.0);
@@ -270,17 +306,12 @@ fn input(t: Tiles, x: &[f32]) -> Vec<f32> {
                 row[1..=t.w].copy_from_slice(&x[plane + y * t.w..][..t.w]);
             }
         }
-        for col in 0..pw {
-            let d = bt(std::array::from_fn(|i| rows[i * pw + col]));
-            for (i, v) in d.into_iter().enumerate() {
-                down[i * pw + col] = v;
-            }
-        }
-        for (i, row) in down.chunks_exact(pw).enumerate() {
-            for tx in 0..tw {
-                let r = bt(std::array::from_fn(|j| row[2 * tx + j]));
-                for (j, val) in r.into_iter().enumerate() {
-                    v[(4 * i + j) * stride + index + tx] = val;
+        down(&rows, &mut cols, pw, bt);
+        for (i, row) in cols.chunks_exact(pw).enumerate() {
+            for j in 0..4 {
+                let dst = &mut v[(4 * i + j) * stride + index..][..tw];
+                for (o, d) in dst.iter_mut().zip(row.windows(4).step_by(2)) {
+                    *o = bt([d[0], d[1], d[2], d[3]])[j];
                 }
             }
         }
@@ -299,21 +330,14 @@ fn input_adjoint(t: Tiles, dv: &[f32]) -> Vec<f32> {
     for_each_tile_row(t, |plane, ty, index| {
         along.fill(0.0);
         for (i, row) in along.chunks_exact_mut(pw).enumerate() {
-            for tx in 0..tw {
-                let r = b(std::array::from_fn(|j| {
-                    dv[(4 * i + j) * stride + index + tx]
-                }));
-                for (j, val) in r.into_iter().enumerate() {
-                    row[2 * tx + j] += val;
+            let src = tile_rows(dv, stride, i, index, tw);
+            for (tx, r) in f_columns(&src, tw, &b).enumerate() {
+                for (o, val) in row[2 * tx..2 * tx + 4].iter_mut().zip(r) {
+                    *o += val;
                 }
             }
         }
-        for col in 0..pw {
-            let r = b(std::array::from_fn(|i| along[i * pw + col]));
-            for (i, v) in r.into_iter().enumerate() {
-                rows[i * pw + col] = v;
-            }
-        }
+        down(&along, &mut rows, pw, b);
         for (i, row) in rows.chunks_exact(pw).enumerate() {
             let y = (2 * ty + i).wrapping_sub(1);
             if y < t.h {
@@ -359,23 +383,19 @@ fn output(t: Tiles, m: &[f32]) -> Vec<f32> {
     let stride = t.c * t.count();
     let mut y = vec![0f32; t.len()];
     let mut along = vec![0f32; 4 * 2 * tw];
+    let mut rows = vec![0f32; 2 * 2 * tw];
     for_each_tile_row(t, |plane, ty, index| {
         for (i, row) in along.chunks_exact_mut(2 * tw).enumerate() {
-            for tx in 0..tw {
-                let r = at(std::array::from_fn(|j| {
-                    m[(4 * i + j) * stride + index + tx]
-                }));
-                row[2 * tx..2 * tx + 2].copy_from_slice(&r);
+            let src = tile_rows(m, stride, i, index, tw);
+            for (pair, r) in row.chunks_exact_mut(2).zip(f_columns(&src, tw, &at)) {
+                pair.copy_from_slice(&r);
             }
         }
-        for i in 0..2 {
+        down(&along, &mut rows, 2 * tw, at);
+        for (i, row) in rows.chunks_exact(2 * tw).enumerate() {
             let oy = 2 * ty + i;
-            if oy >= t.h {
-                break;
-            }
-            let out = &mut y[plane + oy * t.w..][..t.w];
-            for (col, o) in out.iter_mut().enumerate() {
-                *o = at(std::array::from_fn(|r| along[r * 2 * tw + col]))[i];
+            if oy < t.h {
+                y[plane + oy * t.w..][..t.w].copy_from_slice(&row[..t.w]);
             }
         }
     });
@@ -388,7 +408,7 @@ fn output_adjoint(t: Tiles, dy: &[f32], len: usize) -> Vec<f32> {
     let stride = t.c * t.count();
     let mut dm = vec![0f32; len];
     let mut rows = vec![0f32; 2 * 2 * tw];
-    let mut down = vec![0f32; 4 * 2 * tw];
+    let mut cols = vec![0f32; 4 * 2 * tw];
     for_each_tile_row(t, |plane, ty, index| {
         for (i, row) in rows.chunks_exact_mut(2 * tw).enumerate() {
             row.fill(0.0);
@@ -397,17 +417,12 @@ fn output_adjoint(t: Tiles, dy: &[f32], len: usize) -> Vec<f32> {
                 row[..t.w].copy_from_slice(&dy[plane + oy * t.w..][..t.w]);
             }
         }
-        for col in 0..2 * tw {
-            let r = a([rows[col], rows[2 * tw + col]]);
-            for (i, v) in r.into_iter().enumerate() {
-                down[i * 2 * tw + col] = v;
-            }
-        }
-        for (i, row) in down.chunks_exact(2 * tw).enumerate() {
-            for tx in 0..tw {
-                let r = a([row[2 * tx], row[2 * tx + 1]]);
-                for (j, val) in r.into_iter().enumerate() {
-                    dm[(4 * i + j) * stride + index + tx] = val;
+        down(&rows, &mut cols, 2 * tw, a);
+        for (i, row) in cols.chunks_exact(2 * tw).enumerate() {
+            for j in 0..4 {
+                let dst = &mut dm[(4 * i + j) * stride + index..][..tw];
+                for (o, d) in dst.iter_mut().zip(row.chunks_exact(2)) {
+                    *o = a([d[0], d[1]])[j];
                 }
             }
         }
@@ -445,12 +460,7 @@ mod tests {
 
     use super::{Stage, Tiles, Transform, conv3x3};
     use crate::act::ops::im2col;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs()?.max_all()?.to_scalar::<f32>())
-            .expect("same shapes")
-    }
+    use crate::act::tests::{assert_same_gradients, max_abs_diff as max_diff};
 
     fn im2col_conv(x: &Tensor, w: &Tensor) -> candle_core::Result<Tensor> {
         let (_, n, h, wd) = x.dims4()?;
@@ -478,16 +488,8 @@ mod tests {
             let what = format!("{c}→{k}, {n}×{h}×{w}");
             assert_eq!(ours.dims(), theirs.dims(), "{what}");
             assert!(max_diff(&ours, &theirs) < 1e-4, "values {what}");
-            let up = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
-            let ga = (&ours * &up)?.sum_all()?.backward()?;
-            let gb = (&theirs * &up)?.sum_all()?.backward()?;
-            for v in [&x, &wt] {
-                let (p, q) = (
-                    ga.get(v.as_tensor()).expect("gradient"),
-                    gb.get(v.as_tensor()).expect("gradient"),
-                );
-                assert!(max_diff(p, q) < 1e-4, "gradient {what}");
-            }
+            let vars = [("input", &x), ("weight", &wt)];
+            assert_same_gradients(&ours, &theirs, &vars, 1e-4, &what)?;
         }
         assert!(
             conv3x3(
