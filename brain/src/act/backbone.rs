@@ -35,8 +35,8 @@ const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// padding included) times the `(C_out, C_in·k·k)` weight matrix: one GEMM forward, and a
 /// backward pass of GEMMs and one col2im. Measured faster than candle's `conv2d`, whose CPU
 /// backward runs a direct transposed convolution. A 3×3 stride-1 convolution over wide maps
-/// is Winograd's instead ([`conv3x3`], [`winograd_pays`]): 2.25× fewer multiplies. The weight is `(C_out, C_in, k, k)` under
-/// `weight`, as torchvision stores it.
+/// is Winograd's instead ([`conv3x3`], [`winograd_pays`]): 2.25× fewer multiplies. The
+/// weight is `(C_out, C_in, k, k)` under `weight`, as torchvision stores it.
 #[derive(Debug, Clone)]
 struct Conv {
     weight: Tensor,

@@ -194,13 +194,12 @@ impl Transform {
     }
 
     fn run(&self, src: &[f32]) -> Vec<f32> {
-        let out_len = self.lens().1;
         match (self.stage, self.adjoint) {
             (Stage::Input(t), false) => input(t, src),
             (Stage::Input(t), true) => input_adjoint(t, src),
             (Stage::Weight { k, c }, adjoint) => weight(k * c, src, adjoint),
             (Stage::Output(t), false) => output(t, src),
-            (Stage::Output(t), true) => output_adjoint(t, src, out_len),
+            (Stage::Output(t), true) => output_adjoint(t, src),
         }
     }
 }
@@ -403,10 +402,10 @@ fn output(t: Tiles, m: &[f32]) -> Vec<f32> {
 }
 
 /// The adjoint of [`output`]: every tile's `A g Aᵀ` (zero outside the map).
-fn output_adjoint(t: Tiles, dy: &[f32], len: usize) -> Vec<f32> {
+fn output_adjoint(t: Tiles, dy: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let stride = t.c * t.count();
-    let mut dm = vec![0f32; len];
+    let mut dm = vec![0f32; 16 * stride];
     let mut rows = vec![0f32; 2 * 2 * tw];
     let mut cols = vec![0f32; 4 * 2 * tw];
     for_each_tile_row(t, |plane, ty, index| {
