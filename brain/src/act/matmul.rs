@@ -100,6 +100,15 @@ fn operand(l: &Layout, what: &str) -> candle_core::Result<Operand> {
     }
 }
 
+/// `(B, M, N)` for batched operands, `(M, N)` for plain ones.
+fn out_shape(l1: &Layout, ba: usize, m: usize, n: usize) -> Shape {
+    if l1.dims().len() == 3 {
+        Shape::from((ba, m, n))
+    } else {
+        Shape::from((m, n))
+    }
+}
+
 impl CustomOp2 for Product {
     fn name(&self) -> &'static str {
         "matmul-threads"
@@ -142,18 +151,28 @@ impl CustomOp2 for Product {
                 "matmul: a layout reaches past its storage".into(),
             ));
         }
-        let mut out = vec![0f32; ba * m * n];
+        if empty {
+            // gemm writes nothing when there is nothing to add up (k = 0): zeros, as a sum of
+            // no terms.
+            return Ok((
+                CpuStorage::F32(vec![0f32; ba * m * n]),
+                out_shape(l1, ba, m, n),
+            ));
+        }
+        // Not zero-filled first: gemm overwrites every element (`read_dst` false), and
+        // zero-filling the outputs cost 2 % of a `paper` batch-1 pass (memset in perf).
+        let mut out: Vec<f32> = Vec::with_capacity(ba * m * n);
         // Batch `i`'s product into `o` (its `m·n` outputs), split over `par`.
-        let product = |i: usize, o: &mut [f32], par: gemm::Parallelism| {
+        let product = |i: usize, o: &mut [std::mem::MaybeUninit<f32>], par: gemm::Parallelism| {
             // SAFETY: the bounds check above covers every element of both operands that
             // gemm reads; `o` is batch `i`'s `m·n` outputs, written row-major (row stride n,
-            // column stride 1), and nothing else aliases it.
+            // column stride 1) and never read (`read_dst` false), and nothing else aliases it.
             unsafe {
                 gemm::gemm(
                     m,
                     n,
                     k,
-                    o.as_mut_ptr(),
+                    o.as_mut_ptr().cast::<f32>(),
                     1,
                     n as isize,
                     false,
@@ -172,27 +191,24 @@ impl CustomOp2 for Product {
                 );
             }
         };
-        if !empty {
-            if ba >= self.threads {
-                // As many independent products as threads (Winograd's 16): whole products
-                // side by side, each on one thread, instead of each split with a barrier
-                // per block.
-                use rayon::prelude::*;
-                out.par_chunks_mut(m * n)
-                    .enumerate()
-                    .for_each(|(i, o)| product(i, o, gemm::Parallelism::None));
-            } else {
-                for (i, o) in out.chunks_mut(m * n).enumerate() {
-                    product(i, o, gemm::Parallelism::Rayon(self.threads));
-                }
+        let spare = &mut out.spare_capacity_mut()[..ba * m * n];
+        if ba >= self.threads {
+            // As many independent products as threads (Winograd's 16): whole products
+            // side by side, each on one thread, instead of each split with a barrier
+            // per block.
+            use rayon::prelude::*;
+            spare
+                .par_chunks_mut(m * n)
+                .enumerate()
+                .for_each(|(i, o)| product(i, o, gemm::Parallelism::None));
+        } else {
+            for (i, o) in spare.chunks_mut(m * n).enumerate() {
+                product(i, o, gemm::Parallelism::Rayon(self.threads));
             }
         }
-        let shape = if l1.dims().len() == 3 {
-            Shape::from((ba, m, n))
-        } else {
-            Shape::from((m, n))
-        };
-        Ok((CpuStorage::F32(out), shape))
+        // SAFETY: gemm has written all `ba·m·n` elements (k > 0, every batch entry).
+        unsafe { out.set_len(ba * m * n) };
+        Ok((CpuStorage::F32(out), out_shape(l1, ba, m, n)))
     }
 
     fn bwd(

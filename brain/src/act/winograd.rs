@@ -21,6 +21,8 @@
 //! `paper` config (two workers, one process alternating with and without it): a training
 //! step 10.3 → 9.3 s, inference at batch 8 2.72 → 2.54 s, at batch 1 within the noise.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 
 use super::matmul::matmul;
@@ -289,33 +291,75 @@ fn tile_rows(m: &[f32], stride: usize, i: usize, index: usize, len: usize) -> [&
 
 /// `(C, N, H, W)` → `(16, C, T)`: `Bᵀ d B` of every 4×4 input tile (rows `2ty − 1 ..
 /// 2ty + 3`, columns `2tx − 1 .. 2tx + 3`, zero outside the map).
+///
+/// Each of a tile row's 4 input rows is split into its even and odd padded columns (`e[t]`
+/// = column `2t − 1`, `o[t]` = column `2t`), so that tile `tx` reads `(e[tx], o[tx],
+/// e[tx + 1], o[tx + 1])`: `Bᵀ` down the rows and then along them are both element-wise
+/// passes over contiguous runs of `tw + 1` values.
+#[allow(unsafe_code)] // the output is not zero-filled first: every element is written once
 fn input(t: Tiles, x: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
-    // A padded row: input columns −1 .. 2·tw + 1.
-    let pw = 2 * tw + 2;
+    let run = tw + 1;
     let stride = t.c * t.count();
-    let mut v = vec![0f32; 16 * stride];
-    let mut rows = vec![0f32; 4 * pw];
-    let mut cols = vec![0f32; 4 * pw];
+    let mut out = Vec::with_capacity(16 * stride);
+    let v = &mut out.spare_capacity_mut()[..16 * stride];
+    // Rows 0..4 even columns, then rows 0..4 odd columns; transformed down the rows in place.
+    let mut eo = vec![0f32; 8 * run];
     for_each_tile_row(t, |plane, ty, index| {
-        for (i, row) in rows.chunks_exact_mut(pw).enumerate() {
-            row.fill(0.0);
+        let (even, odd) = eo.split_at_mut(4 * run);
+        for i in 0..4 {
+            let (e, o) = (&mut even[i * run..][..run], &mut odd[i * run..][..run]);
+            e.fill(0.0);
+            o.fill(0.0);
             let y = (2 * ty + i).wrapping_sub(1);
-            if y < t.h {
-                row[1..=t.w].copy_from_slice(&x[plane + y * t.w..][..t.w]);
+            if y >= t.h {
+                continue;
+            }
+            let src = &x[plane + y * t.w..][..t.w];
+            // Column 2t − 1 for t ≥ 1 (odd columns of the map), column 2t (even ones).
+            for (e, pair) in e[1..].iter_mut().zip(src[1..].chunks(2)) {
+                *e = pair[0];
+            }
+            for (o, pair) in o.iter_mut().zip(src.chunks(2)) {
+                *o = pair[0];
             }
         }
-        down(&rows, &mut cols, pw, bt);
-        for (i, row) in cols.chunks_exact(pw).enumerate() {
-            for j in 0..4 {
-                let dst = &mut v[(4 * i + j) * stride + index..][..tw];
-                for (o, d) in dst.iter_mut().zip(row.windows(4).step_by(2)) {
-                    *o = bt([d[0], d[1], d[2], d[3]])[j];
-                }
-            }
+        for half in [even, odd] {
+            down_in_place(half, run, bt);
+        }
+        let (even, odd) = eo.split_at(4 * run);
+        for i in 0..4 {
+            let (e, o) = (&even[i * run..][..run], &odd[i * run..][..run]);
+            let (e1, o1) = (&e[1..], &o[1..]);
+            let row = |j: usize| (4 * i + j) * stride + index;
+            zip_map(&mut v[row(0)..][..tw], e, e1, |a, b| a - b);
+            zip_map(&mut v[row(1)..][..tw], o, e1, |a, b| a + b);
+            zip_map(&mut v[row(2)..][..tw], e1, o, |a, b| a - b);
+            zip_map(&mut v[row(3)..][..tw], o, o1, |a, b| a - b);
         }
     });
-    v
+    // SAFETY: the tile rows' runs `index .. index + tw` cover `0 .. stride` in each of the
+    // 16 rows (index = (plane·th + ty)·tw over every plane and tile row), so every element
+    // has been written.
+    unsafe { out.set_len(16 * stride) };
+    out
+}
+
+/// `dst[i] = f(a[i], b[i])` over `dst`'s length.
+fn zip_map(dst: &mut [MaybeUninit<f32>], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) {
+    for ((d, &a), &b) in dst.iter_mut().zip(a).zip(b) {
+        d.write(f(a, b));
+    }
+}
+
+/// `f` down every column of the 4 rows of `rows` (each `width` long), in place.
+fn down_in_place(rows: &mut [f32], width: usize, f: impl Fn([f32; 4]) -> [f32; 4]) {
+    let (r0, rest) = rows.split_at_mut(width);
+    let (r1, rest) = rest.split_at_mut(width);
+    let (r2, r3) = rest.split_at_mut(width);
+    for (((a, b), c), d) in r0.iter_mut().zip(r1).zip(r2).zip(&mut r3[..width]) {
+        [*a, *b, *c, *d] = f([*a, *b, *c, *d]);
+    }
 }
 
 /// The adjoint of [`input`]: every tile's `B v Bᵀ` added back where the tile was read.
@@ -376,29 +420,55 @@ fn weight(kernels: usize, src: &[f32], adjoint: bool) -> Vec<f32> {
     out
 }
 
-/// `(16, K, T)` → `(K, N, H, W)`: every tile's `Aᵀ m A`, cropped to the map.
+/// `(16, K, T)` → `(K, N, H, W)`: every tile's `Aᵀ m A`, cropped to the map: `Aᵀ` down
+/// each of the tile's 4 columns (element-wise over the tile row's contiguous runs), then
+/// along the 2 resulting rows, written interleaved into the map's two output rows.
+#[allow(unsafe_code)] // the output is not zero-filled first: every element is written once
 fn output(t: Tiles, m: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let stride = t.c * t.count();
-    let mut y = vec![0f32; t.len()];
-    let mut along = vec![0f32; 4 * 2 * tw];
-    let mut rows = vec![0f32; 2 * 2 * tw];
+    let mut out = Vec::with_capacity(t.len());
+    let y = &mut out.spare_capacity_mut()[..t.len()];
+    // Output row r's 4 columns, `tw` long each: `cols[(4r + j)·tw ..]`.
+    let mut cols = vec![0f32; 8 * tw];
     for_each_tile_row(t, |plane, ty, index| {
-        for (i, row) in along.chunks_exact_mut(2 * tw).enumerate() {
-            let src = tile_rows(m, stride, i, index, tw);
-            for (pair, r) in row.chunks_exact_mut(2).zip(f_columns(&src, tw, &at)) {
-                pair.copy_from_slice(&r);
+        let (top, bottom) = cols.split_at_mut(4 * tw);
+        for j in 0..4 {
+            let [m0, m1, m2, m3] = tile_column(m, stride, j, index, tw);
+            let (c0, c1) = (&mut top[j * tw..][..tw], &mut bottom[j * tw..][..tw]);
+            for (k, (c0, c1)) in c0.iter_mut().zip(c1.iter_mut()).enumerate() {
+                [*c0, *c1] = at([m0[k], m1[k], m2[k], m3[k]]);
             }
         }
-        down(&along, &mut rows, 2 * tw, at);
-        for (i, row) in rows.chunks_exact(2 * tw).enumerate() {
-            let oy = 2 * ty + i;
-            if oy < t.h {
-                y[plane + oy * t.w..][..t.w].copy_from_slice(&row[..t.w]);
+        for r in 0..2 {
+            let oy = 2 * ty + r;
+            if oy >= t.h {
+                continue;
+            }
+            let [q0, q1, q2, q3] = std::array::from_fn(|j| &cols[(4 * r + j) * tw..][..tw]);
+            let out = &mut y[plane + oy * t.w..][..t.w];
+            let mut pairs = out.chunks_exact_mut(2);
+            for (k, pair) in pairs.by_ref().enumerate() {
+                let [y0, y1] = at([q0[k], q1[k], q2[k], q3[k]]);
+                pair[0].write(y0);
+                pair[1].write(y1);
+            }
+            if let [last] = pairs.into_remainder() {
+                let k = tw - 1;
+                last.write(at([q0[k], q1[k], q2[k], q3[k]])[0]);
             }
         }
     });
-    y
+    // SAFETY: every plane's rows `0 .. h` (two per tile row, the second cropped when `h`
+    // is odd) have been written whole, `w` values each.
+    unsafe { out.set_len(t.len()) };
+    out
+}
+
+/// Column `j` of a tile row's transformed 4×4 tiles: rows `j, 4 + j, 8 + j, 12 + j` of a
+/// `(16, ·, T)` matrix (`stride` apart), each from column `index`, `len` long.
+fn tile_column(m: &[f32], stride: usize, j: usize, index: usize, len: usize) -> [&[f32]; 4] {
+    std::array::from_fn(|i| &m[(4 * i + j) * stride + index..][..len])
 }
 
 /// The adjoint of [`output`]: every tile's `A g Aᵀ` (zero outside the map).
