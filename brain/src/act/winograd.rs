@@ -246,8 +246,8 @@ impl CustomOp1 for Transform {
 }
 
 /// The tiles row by row, each tile row's transform separated into a pass down the columns
-/// (element-wise over the row) and one along it, so that every inner loop runs over
-/// contiguous rows: `f(plane, ty, index)` for the plane's offset in the map, the tile row
+/// and one along the row, each element-wise over contiguous runs (the rows split into
+/// their even and odd columns where a tile's columns interleave): `f(plane, ty, index)` for the plane's offset in the map, the tile row
 /// and the index `c·T + t` of its first tile in a transformed `(16, C, T)` matrix.
 fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
     let (th, tw) = t.grid();
@@ -256,31 +256,6 @@ fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
             f(plane * t.h * t.w, ty, (plane * th + ty) * tw);
         }
     }
-}
-
-/// `f` down every column of the `I` rows of `src` (each `width` long) into the `O` rows of
-/// `dst`.
-fn down<const I: usize, const O: usize>(
-    src: &[f32],
-    dst: &mut [f32],
-    width: usize,
-    f: impl Fn([f32; I]) -> [f32; O],
-) {
-    let src: [&[f32]; I] = std::array::from_fn(|i| &src[i * width..(i + 1) * width]);
-    for (col, v) in f_columns(&src, width, &f).enumerate() {
-        for (o, val) in v.into_iter().enumerate() {
-            dst[o * width + col] = val;
-        }
-    }
-}
-
-/// `f` of every column of the rows `src`, in column order.
-fn f_columns<'a, const I: usize, const O: usize>(
-    src: &'a [&'a [f32]; I],
-    width: usize,
-    f: &'a impl Fn([f32; I]) -> [f32; O],
-) -> impl Iterator<Item = [f32; O]> + 'a {
-    (0..width).map(move |col| f(std::array::from_fn(|i| src[i][col])))
 }
 
 /// The 4 rows `4i .. 4i + 4` of a transformed `(16, ·, T)` matrix (`stride` apart), each
@@ -363,31 +338,50 @@ fn down_in_place(rows: &mut [f32], width: usize, f: impl Fn([f32; 4]) -> [f32; 4
 }
 
 /// The adjoint of [`input`]: every tile's `B v Bᵀ` added back where the tile was read.
+/// Along a tile row, tile `tx` adds its 4 columns to padded columns `2tx .. 2tx + 4`, so
+/// the even padded columns (`e[t]`, input column `2t − 1`) and the odd ones (`o[t]`,
+/// column `2t`) are each a sum of two contiguous element-wise runs; `B` down the rows is
+/// then one more element-wise pass, and the rows are added back interleaved.
 fn input_adjoint(t: Tiles, dv: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
-    let pw = 2 * tw + 2;
+    let run = tw + 1;
     let stride = t.c * t.count();
     let mut dx = vec![0f32; t.len()];
-    let mut along = vec![0f32; 4 * pw];
-    let mut rows = vec![0f32; 4 * pw];
+    // Rows 0..4 even padded columns, then rows 0..4 odd ones.
+    let mut eo = vec![0f32; 8 * run];
     for_each_tile_row(t, |plane, ty, index| {
-        along.fill(0.0);
-        for (i, row) in along.chunks_exact_mut(pw).enumerate() {
-            let src = tile_rows(dv, stride, i, index, tw);
-            for (tx, r) in f_columns(&src, tw, &b).enumerate() {
-                for (o, val) in row[2 * tx..2 * tx + 4].iter_mut().zip(r) {
-                    *o += val;
-                }
+        let (even, odd) = eo.split_at_mut(4 * run);
+        for i in 0..4 {
+            let [v0, v1, v2, v3] = tile_rows(dv, stride, i, index, tw);
+            let (e, o) = (&mut even[i * run..][..run], &mut odd[i * run..][..run]);
+            // B v = (v0, v1 − v2 + v3, v1 + v2 − v0, −v3) at padded columns 2tx .. 2tx + 4.
+            e[tw] = 0.0;
+            o[tw] = 0.0;
+            for k in 0..tw {
+                e[k] = v0[k];
+                o[k] = v1[k] - v2[k] + v3[k];
+            }
+            for k in 0..tw {
+                e[k + 1] += v1[k] + v2[k] - v0[k];
+                o[k + 1] -= v3[k];
             }
         }
-        down(&along, &mut rows, pw, b);
-        for (i, row) in rows.chunks_exact(pw).enumerate() {
+        for half in [even, odd] {
+            down_in_place(half, run, b);
+        }
+        let (even, odd) = eo.split_at(4 * run);
+        for i in 0..4 {
             let y = (2 * ty + i).wrapping_sub(1);
-            if y < t.h {
-                let out = &mut dx[plane + y * t.w..][..t.w];
-                for (o, v) in out.iter_mut().zip(&row[1..]) {
-                    *o += v;
-                }
+            if y >= t.h {
+                continue;
+            }
+            let out = &mut dx[plane + y * t.w..][..t.w];
+            // Input column 2t − 1 from e[t] (t ≥ 1), column 2t from o[t].
+            for (pair, e) in out[1..].chunks_mut(2).zip(&even[i * run + 1..]) {
+                pair[0] += e;
+            }
+            for (pair, o) in out.chunks_mut(2).zip(&odd[i * run..]) {
+                pair[0] += o;
             }
         }
     });
@@ -471,32 +465,55 @@ fn tile_column(m: &[f32], stride: usize, j: usize, index: usize, len: usize) -> 
     std::array::from_fn(|i| &m[(4 * i + j) * stride + index..][..len])
 }
 
-/// The adjoint of [`output`]: every tile's `A g Aᵀ` (zero outside the map).
+/// The adjoint of [`output`]: every tile's `A g Aᵀ` (zero outside the map). Each of a
+/// tile row's two output rows is split into its even and odd columns once; `A` down the
+/// rows and along them are then element-wise passes over contiguous runs.
+#[allow(unsafe_code)] // the output is not zero-filled first: every element is written once
 fn output_adjoint(t: Tiles, dy: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let stride = t.c * t.count();
-    let mut dm = vec![0f32; 16 * stride];
-    let mut rows = vec![0f32; 2 * 2 * tw];
-    let mut cols = vec![0f32; 4 * 2 * tw];
+    let mut out = Vec::with_capacity(16 * stride);
+    let dm = &mut out.spare_capacity_mut()[..16 * stride];
+    // Rows 0..4 (after `A` down the two output rows) even columns, then odd ones.
+    let mut eo = vec![0f32; 8 * tw];
     for_each_tile_row(t, |plane, ty, index| {
-        for (i, row) in rows.chunks_exact_mut(2 * tw).enumerate() {
-            row.fill(0.0);
-            let oy = 2 * ty + i;
-            if oy < t.h {
-                row[..t.w].copy_from_slice(&dy[plane + oy * t.w..][..t.w]);
+        let (even, odd) = eo.split_at_mut(4 * tw);
+        for r in 0..2 {
+            let (e, o) = (&mut even[r * tw..][..tw], &mut odd[r * tw..][..tw]);
+            e.fill(0.0);
+            o.fill(0.0);
+            let oy = 2 * ty + r;
+            if oy >= t.h {
+                continue;
+            }
+            let src = &dy[plane + oy * t.w..][..t.w];
+            for ((e, o), pair) in e.iter_mut().zip(o.iter_mut()).zip(src.chunks(2)) {
+                *e = pair[0];
+                *o = pair.get(1).copied().unwrap_or(0.0);
             }
         }
-        down(&rows, &mut cols, 2 * tw, a);
-        for (i, row) in cols.chunks_exact(2 * tw).enumerate() {
-            for j in 0..4 {
-                let dst = &mut dm[(4 * i + j) * stride + index..][..tw];
-                for (o, d) in dst.iter_mut().zip(row.chunks_exact(2)) {
-                    *o = a([d[0], d[1]])[j];
-                }
+        for half in [even, odd] {
+            // A y = (y0, y0 + y1, y0 − y1, −y1) down the two rows, into rows 0..4.
+            let (y0, rest) = half.split_at_mut(tw);
+            let (y1, rest) = rest.split_at_mut(tw);
+            let (r2, r3) = rest.split_at_mut(tw);
+            for (((p, q), r), s) in y0.iter_mut().zip(y1.iter_mut()).zip(r2).zip(r3) {
+                [*p, *q, *r, *s] = a([*p, *q]);
             }
+        }
+        let (even, odd) = eo.split_at(4 * tw);
+        for i in 0..4 {
+            let (e, o) = (&even[i * tw..][..tw], &odd[i * tw..][..tw]);
+            let row = |j: usize| (4 * i + j) * stride + index;
+            zip_map(&mut dm[row(0)..][..tw], e, o, |e, _| e);
+            zip_map(&mut dm[row(1)..][..tw], e, o, |e, o| e + o);
+            zip_map(&mut dm[row(2)..][..tw], e, o, |e, o| e - o);
+            zip_map(&mut dm[row(3)..][..tw], e, o, |_, o| -o);
         }
     });
-    dm
+    // SAFETY: as in [`input`], the tile rows' runs cover every element of the 16 rows.
+    unsafe { out.set_len(16 * stride) };
+    out
 }
 
 /// A 3×3 convolution with stride 1 and zero padding 1 (no bias) of `x` `(C, N, H, W)` with
