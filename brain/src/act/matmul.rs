@@ -20,6 +20,8 @@ use std::cell::Cell;
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 
+use super::ops::written_whole;
+
 thread_local! {
     static PRODUCT_THREADS: Cell<usize> = const { Cell::new(1) };
 }
@@ -159,9 +161,6 @@ impl CustomOp2 for Product {
                 out_shape(l1, ba, m, n),
             ));
         }
-        // Not zero-filled first: gemm overwrites every element (`read_dst` false), and
-        // zero-filling the outputs cost 2 % of a `paper` batch-1 pass (memset in perf).
-        let mut out: Vec<f32> = Vec::with_capacity(ba * m * n);
         // Batch `i`'s product into `o` (its `m·n` outputs), split over `par`.
         let product = |i: usize, o: &mut [std::mem::MaybeUninit<f32>], par: gemm::Parallelism| {
             // SAFETY: the bounds check above covers every element of both operands that
@@ -191,23 +190,25 @@ impl CustomOp2 for Product {
                 );
             }
         };
-        let spare = &mut out.spare_capacity_mut()[..ba * m * n];
-        if ba >= self.threads {
-            // As many independent products as threads (Winograd's 16): whole products
-            // side by side, each on one thread, instead of each split with a barrier
-            // per block.
-            use rayon::prelude::*;
-            spare
-                .par_chunks_mut(m * n)
-                .enumerate()
-                .for_each(|(i, o)| product(i, o, gemm::Parallelism::None));
-        } else {
-            for (i, o) in spare.chunks_mut(m * n).enumerate() {
-                product(i, o, gemm::Parallelism::Rayon(self.threads));
+        let fill = |spare: &mut [std::mem::MaybeUninit<f32>]| {
+            if ba >= self.threads {
+                // As many independent products as threads (Winograd's 16): whole products
+                // side by side, each on one thread, instead of each split with a barrier
+                // per block.
+                use rayon::prelude::*;
+                spare
+                    .par_chunks_mut(m * n)
+                    .enumerate()
+                    .for_each(|(i, o)| product(i, o, gemm::Parallelism::None));
+            } else {
+                for (i, o) in spare.chunks_mut(m * n).enumerate() {
+                    product(i, o, gemm::Parallelism::Rayon(self.threads));
+                }
             }
-        }
-        // SAFETY: gemm has written all `ba·m·n` elements (k > 0, every batch entry).
-        unsafe { out.set_len(ba * m * n) };
+        };
+        // SAFETY: gemm writes all `ba·m·n` elements (k > 0, every batch entry; `read_dst`
+        // false, so it never reads them).
+        let out = unsafe { written_whole(ba * m * n, fill) };
         Ok((CpuStorage::F32(out), out_shape(l1, ba, m, n)))
     }
 

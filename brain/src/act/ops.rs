@@ -32,7 +32,28 @@
 //! an error. Each is checked against the primitive composition it replaces, values and
 //! gradients, in the tests below.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
+
+/// `len` values written by `fill`, without zero-filling them first: the split products' and
+/// Winograd's outputs are up to tens of MiB and written whole, and zeroing them first cost
+/// 2 % of a `paper` batch-1 pass (memset in perf). A panic in `fill` leaves nothing behind
+/// to read.
+///
+/// # Safety
+/// `fill` must write every element of the slice it is given.
+#[allow(unsafe_code)]
+pub(super) unsafe fn written_whole(
+    len: usize,
+    fill: impl FnOnce(&mut [MaybeUninit<f32>]),
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len);
+    fill(&mut out.spare_capacity_mut()[..len]);
+    // SAFETY: the caller's promise: `fill` has written all `len` elements.
+    unsafe { out.set_len(len) };
+    out
+}
 
 pub(super) fn contiguous_f32<'a>(
     s: &'a CpuStorage,

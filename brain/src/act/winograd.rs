@@ -26,7 +26,7 @@ use std::mem::MaybeUninit;
 use candle_core::{CpuStorage, CustomOp1, Layout, Shape, Tensor};
 
 use super::matmul::matmul;
-use super::ops::contiguous_f32;
+use super::ops::{contiguous_f32, written_whole};
 
 /// The tiling of an `(C, N, H, W)` map (or of the output `(K, N, H, W)`, with `c` = K).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -246,9 +246,10 @@ impl CustomOp1 for Transform {
 }
 
 /// The tiles row by row, each tile row's transform separated into a pass down the columns
-/// and one along the row, each element-wise over contiguous runs (the rows split into
-/// their even and odd columns where a tile's columns interleave): `f(plane, ty, index)` for the plane's offset in the map, the tile row
-/// and the index `c·T + t` of its first tile in a transformed `(16, C, T)` matrix.
+/// and one along the row, each element-wise over contiguous runs (the rows split into their
+/// even and odd columns where a tile's columns interleave): `f(plane, ty, index)` for the
+/// plane's offset in the map, the tile row and the index `c·T + t` of its first tile in a
+/// transformed `(16, C, T)` matrix.
 fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
     let (th, tw) = t.grid();
     for plane in 0..t.c * t.n {
@@ -258,10 +259,17 @@ fn for_each_tile_row(t: Tiles, mut f: impl FnMut(usize, usize, usize)) {
     }
 }
 
-/// The 4 rows `4i .. 4i + 4` of a transformed `(16, ·, T)` matrix (`stride` apart), each
-/// from column `index`, `len` long.
-fn tile_rows(m: &[f32], stride: usize, i: usize, index: usize, len: usize) -> [&[f32]; 4] {
-    std::array::from_fn(|j| &m[(4 * i + j) * stride + index..][..len])
+/// 4 rows of a transformed `(16, ·, T)` matrix (`stride` apart), each from column `index`,
+/// `len` long: rows `first + k·step` — row `i` of the tiles' 4×4 values with `(4i, 1)`,
+/// column `j` with `(j, 4)`.
+fn tile_rows(
+    m: &[f32],
+    stride: usize,
+    (first, step): (usize, usize),
+    index: usize,
+    len: usize,
+) -> [&[f32]; 4] {
+    std::array::from_fn(|k| &m[(first + k * step) * stride + index..][..len])
 }
 
 /// `(C, N, H, W)` → `(16, C, T)`: `Bᵀ d B` of every 4×4 input tile (rows `2ty − 1 ..
@@ -276,48 +284,47 @@ fn input(t: Tiles, x: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let run = tw + 1;
     let stride = t.c * t.count();
-    let mut out = Vec::with_capacity(16 * stride);
-    let v = &mut out.spare_capacity_mut()[..16 * stride];
     // Rows 0..4 even columns, then rows 0..4 odd columns; transformed down the rows in place.
     let mut eo = vec![0f32; 8 * run];
-    for_each_tile_row(t, |plane, ty, index| {
-        let (even, odd) = eo.split_at_mut(4 * run);
-        for i in 0..4 {
-            let (e, o) = (&mut even[i * run..][..run], &mut odd[i * run..][..run]);
-            e.fill(0.0);
-            o.fill(0.0);
-            let y = (2 * ty + i).wrapping_sub(1);
-            if y >= t.h {
-                continue;
+    let fill = |v: &mut [MaybeUninit<f32>]| {
+        for_each_tile_row(t, |plane, ty, index| {
+            let (even, odd) = eo.split_at_mut(4 * run);
+            for i in 0..4 {
+                let (e, o) = (&mut even[i * run..][..run], &mut odd[i * run..][..run]);
+                e.fill(0.0);
+                o.fill(0.0);
+                let y = (2 * ty + i).wrapping_sub(1);
+                if y >= t.h {
+                    continue;
+                }
+                let src = &x[plane + y * t.w..][..t.w];
+                // Column 2t − 1 for t ≥ 1 (odd columns of the map), column 2t (even ones).
+                for (e, pair) in e[1..].iter_mut().zip(src[1..].chunks(2)) {
+                    *e = pair[0];
+                }
+                for (o, pair) in o.iter_mut().zip(src.chunks(2)) {
+                    *o = pair[0];
+                }
             }
-            let src = &x[plane + y * t.w..][..t.w];
-            // Column 2t − 1 for t ≥ 1 (odd columns of the map), column 2t (even ones).
-            for (e, pair) in e[1..].iter_mut().zip(src[1..].chunks(2)) {
-                *e = pair[0];
+            for half in [even, odd] {
+                down_in_place(half, run, bt);
             }
-            for (o, pair) in o.iter_mut().zip(src.chunks(2)) {
-                *o = pair[0];
+            let (even, odd) = eo.split_at(4 * run);
+            for i in 0..4 {
+                let (e, o) = (&even[i * run..][..run], &odd[i * run..][..run]);
+                let (e1, o1) = (&e[1..], &o[1..]);
+                let row = |j: usize| (4 * i + j) * stride + index;
+                zip_map(&mut v[row(0)..][..tw], e, e1, |a, b| a - b);
+                zip_map(&mut v[row(1)..][..tw], o, e1, |a, b| a + b);
+                zip_map(&mut v[row(2)..][..tw], e1, o, |a, b| a - b);
+                zip_map(&mut v[row(3)..][..tw], o, o1, |a, b| a - b);
             }
-        }
-        for half in [even, odd] {
-            down_in_place(half, run, bt);
-        }
-        let (even, odd) = eo.split_at(4 * run);
-        for i in 0..4 {
-            let (e, o) = (&even[i * run..][..run], &odd[i * run..][..run]);
-            let (e1, o1) = (&e[1..], &o[1..]);
-            let row = |j: usize| (4 * i + j) * stride + index;
-            zip_map(&mut v[row(0)..][..tw], e, e1, |a, b| a - b);
-            zip_map(&mut v[row(1)..][..tw], o, e1, |a, b| a + b);
-            zip_map(&mut v[row(2)..][..tw], e1, o, |a, b| a - b);
-            zip_map(&mut v[row(3)..][..tw], o, o1, |a, b| a - b);
-        }
-    });
+        });
+    };
     // SAFETY: the tile rows' runs `index .. index + tw` cover `0 .. stride` in each of the
     // 16 rows (index = (plane·th + ty)·tw over every plane and tile row), so every element
-    // has been written.
-    unsafe { out.set_len(16 * stride) };
-    out
+    // is written.
+    unsafe { written_whole(16 * stride, fill) }
 }
 
 /// `dst[i] = f(a[i], b[i])` over `dst`'s length.
@@ -352,7 +359,7 @@ fn input_adjoint(t: Tiles, dv: &[f32]) -> Vec<f32> {
     for_each_tile_row(t, |plane, ty, index| {
         let (even, odd) = eo.split_at_mut(4 * run);
         for i in 0..4 {
-            let [v0, v1, v2, v3] = tile_rows(dv, stride, i, index, tw);
+            let [v0, v1, v2, v3] = tile_rows(dv, stride, (4 * i, 1), index, tw);
             let (e, o) = (&mut even[i * run..][..run], &mut odd[i * run..][..run]);
             // B v = (v0, v1 − v2 + v3, v1 + v2 − v0, −v3) at padded columns 2tx .. 2tx + 4.
             e[tw] = 0.0;
@@ -421,48 +428,41 @@ fn weight(kernels: usize, src: &[f32], adjoint: bool) -> Vec<f32> {
 fn output(t: Tiles, m: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let stride = t.c * t.count();
-    let mut out = Vec::with_capacity(t.len());
-    let y = &mut out.spare_capacity_mut()[..t.len()];
     // Output row r's 4 columns, `tw` long each: `cols[(4r + j)·tw ..]`.
     let mut cols = vec![0f32; 8 * tw];
-    for_each_tile_row(t, |plane, ty, index| {
-        let (top, bottom) = cols.split_at_mut(4 * tw);
-        for j in 0..4 {
-            let [m0, m1, m2, m3] = tile_column(m, stride, j, index, tw);
-            let (c0, c1) = (&mut top[j * tw..][..tw], &mut bottom[j * tw..][..tw]);
-            for (k, (c0, c1)) in c0.iter_mut().zip(c1.iter_mut()).enumerate() {
-                [*c0, *c1] = at([m0[k], m1[k], m2[k], m3[k]]);
+    let fill = |y: &mut [MaybeUninit<f32>]| {
+        for_each_tile_row(t, |plane, ty, index| {
+            let (top, bottom) = cols.split_at_mut(4 * tw);
+            for j in 0..4 {
+                let [m0, m1, m2, m3] = tile_rows(m, stride, (j, 4), index, tw);
+                let (c0, c1) = (&mut top[j * tw..][..tw], &mut bottom[j * tw..][..tw]);
+                for (k, (c0, c1)) in c0.iter_mut().zip(c1.iter_mut()).enumerate() {
+                    [*c0, *c1] = at([m0[k], m1[k], m2[k], m3[k]]);
+                }
             }
-        }
-        for r in 0..2 {
-            let oy = 2 * ty + r;
-            if oy >= t.h {
-                continue;
+            for r in 0..2 {
+                let oy = 2 * ty + r;
+                if oy >= t.h {
+                    continue;
+                }
+                let [q0, q1, q2, q3] = std::array::from_fn(|j| &cols[(4 * r + j) * tw..][..tw]);
+                let out = &mut y[plane + oy * t.w..][..t.w];
+                let mut pairs = out.chunks_exact_mut(2);
+                for (k, pair) in pairs.by_ref().enumerate() {
+                    let [y0, y1] = at([q0[k], q1[k], q2[k], q3[k]]);
+                    pair[0].write(y0);
+                    pair[1].write(y1);
+                }
+                if let [last] = pairs.into_remainder() {
+                    let k = tw - 1;
+                    last.write(at([q0[k], q1[k], q2[k], q3[k]])[0]);
+                }
             }
-            let [q0, q1, q2, q3] = std::array::from_fn(|j| &cols[(4 * r + j) * tw..][..tw]);
-            let out = &mut y[plane + oy * t.w..][..t.w];
-            let mut pairs = out.chunks_exact_mut(2);
-            for (k, pair) in pairs.by_ref().enumerate() {
-                let [y0, y1] = at([q0[k], q1[k], q2[k], q3[k]]);
-                pair[0].write(y0);
-                pair[1].write(y1);
-            }
-            if let [last] = pairs.into_remainder() {
-                let k = tw - 1;
-                last.write(at([q0[k], q1[k], q2[k], q3[k]])[0]);
-            }
-        }
-    });
+        });
+    };
     // SAFETY: every plane's rows `0 .. h` (two per tile row, the second cropped when `h`
-    // is odd) have been written whole, `w` values each.
-    unsafe { out.set_len(t.len()) };
-    out
-}
-
-/// Column `j` of a tile row's transformed 4×4 tiles: rows `j, 4 + j, 8 + j, 12 + j` of a
-/// `(16, ·, T)` matrix (`stride` apart), each from column `index`, `len` long.
-fn tile_column(m: &[f32], stride: usize, j: usize, index: usize, len: usize) -> [&[f32]; 4] {
-    std::array::from_fn(|i| &m[(4 * i + j) * stride + index..][..len])
+    // is odd) are written whole, `w` values each.
+    unsafe { written_whole(t.len(), fill) }
 }
 
 /// The adjoint of [`output`]: every tile's `A g Aᵀ` (zero outside the map). Each of a
@@ -472,48 +472,47 @@ fn tile_column(m: &[f32], stride: usize, j: usize, index: usize, len: usize) -> 
 fn output_adjoint(t: Tiles, dy: &[f32]) -> Vec<f32> {
     let (_, tw) = t.grid();
     let stride = t.c * t.count();
-    let mut out = Vec::with_capacity(16 * stride);
-    let dm = &mut out.spare_capacity_mut()[..16 * stride];
     // Rows 0..4 (after `A` down the two output rows) even columns, then odd ones.
     let mut eo = vec![0f32; 8 * tw];
-    for_each_tile_row(t, |plane, ty, index| {
-        let (even, odd) = eo.split_at_mut(4 * tw);
-        for r in 0..2 {
-            let (e, o) = (&mut even[r * tw..][..tw], &mut odd[r * tw..][..tw]);
-            e.fill(0.0);
-            o.fill(0.0);
-            let oy = 2 * ty + r;
-            if oy >= t.h {
-                continue;
+    let fill = |dm: &mut [MaybeUninit<f32>]| {
+        for_each_tile_row(t, |plane, ty, index| {
+            let (even, odd) = eo.split_at_mut(4 * tw);
+            for r in 0..2 {
+                let (e, o) = (&mut even[r * tw..][..tw], &mut odd[r * tw..][..tw]);
+                e.fill(0.0);
+                o.fill(0.0);
+                let oy = 2 * ty + r;
+                if oy >= t.h {
+                    continue;
+                }
+                let src = &dy[plane + oy * t.w..][..t.w];
+                for ((e, o), pair) in e.iter_mut().zip(o.iter_mut()).zip(src.chunks(2)) {
+                    *e = pair[0];
+                    *o = pair.get(1).copied().unwrap_or(0.0);
+                }
             }
-            let src = &dy[plane + oy * t.w..][..t.w];
-            for ((e, o), pair) in e.iter_mut().zip(o.iter_mut()).zip(src.chunks(2)) {
-                *e = pair[0];
-                *o = pair.get(1).copied().unwrap_or(0.0);
+            for half in [even, odd] {
+                // A y = (y0, y0 + y1, y0 − y1, −y1) down the two rows, into rows 0..4.
+                let (y0, rest) = half.split_at_mut(tw);
+                let (y1, rest) = rest.split_at_mut(tw);
+                let (r2, r3) = rest.split_at_mut(tw);
+                for (((p, q), r), s) in y0.iter_mut().zip(y1.iter_mut()).zip(r2).zip(r3) {
+                    [*p, *q, *r, *s] = a([*p, *q]);
+                }
             }
-        }
-        for half in [even, odd] {
-            // A y = (y0, y0 + y1, y0 − y1, −y1) down the two rows, into rows 0..4.
-            let (y0, rest) = half.split_at_mut(tw);
-            let (y1, rest) = rest.split_at_mut(tw);
-            let (r2, r3) = rest.split_at_mut(tw);
-            for (((p, q), r), s) in y0.iter_mut().zip(y1.iter_mut()).zip(r2).zip(r3) {
-                [*p, *q, *r, *s] = a([*p, *q]);
+            let (even, odd) = eo.split_at(4 * tw);
+            for i in 0..4 {
+                let (e, o) = (&even[i * tw..][..tw], &odd[i * tw..][..tw]);
+                let row = |j: usize| (4 * i + j) * stride + index;
+                zip_map(&mut dm[row(0)..][..tw], e, o, |e, _| e);
+                zip_map(&mut dm[row(1)..][..tw], e, o, |e, o| e + o);
+                zip_map(&mut dm[row(2)..][..tw], e, o, |e, o| e - o);
+                zip_map(&mut dm[row(3)..][..tw], e, o, |_, o| -o);
             }
-        }
-        let (even, odd) = eo.split_at(4 * tw);
-        for i in 0..4 {
-            let (e, o) = (&even[i * tw..][..tw], &odd[i * tw..][..tw]);
-            let row = |j: usize| (4 * i + j) * stride + index;
-            zip_map(&mut dm[row(0)..][..tw], e, o, |e, _| e);
-            zip_map(&mut dm[row(1)..][..tw], e, o, |e, o| e + o);
-            zip_map(&mut dm[row(2)..][..tw], e, o, |e, o| e - o);
-            zip_map(&mut dm[row(3)..][..tw], e, o, |_, o| -o);
-        }
-    });
+        });
+    };
     // SAFETY: as in [`input`], the tile rows' runs cover every element of the 16 rows.
-    unsafe { out.set_len(16 * stride) };
-    out
+    unsafe { written_whole(16 * stride, fill) }
 }
 
 /// A 3×3 convolution with stride 1 and zero padding 1 (no bias) of `x` `(C, N, H, W)` with
