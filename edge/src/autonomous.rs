@@ -15,7 +15,7 @@ use std::collections::VecDeque;
 use bilat_schemas::cdr;
 use bilat_schemas::keys::RobotId;
 use bilat_schemas::msg::ActionChunk;
-use bilat_schemas::robot::RobotSpec;
+use bilat_schemas::robot::{JointSpec, RobotSpec};
 
 use crate::controller::{MAX_JOINTS, Reference};
 
@@ -76,6 +76,9 @@ pub struct Chunk {
     pub velocity: Vec<f64>,
     /// τ [N·m].
     pub torque: Vec<f64>,
+    /// Why the chunk was cut short, if it was: its actions from the first one beyond the limits
+    /// on are dropped (see [`check_chunk`]).
+    pub cut: Option<String>,
     /// `observation_sent_wall_ns` echoed by the brain.
     pub observation_sent_wall_ns: u64,
     /// Edge wall clock at receipt [ns].
@@ -123,10 +126,16 @@ impl Chunk {
 }
 
 /// Decodes and checks a chunk payload for `robot`: it must name this robot, carry the spec's
-/// joints in order, be non-empty with a positive period, and every value must be finite and
-/// within the joint limits (angles up to [`ANGLE_SATURATION_RAD`] outside, which are saturated
-/// to the range; velocities ×[`VELOCITY_SLACK`]; torques within the torque limit). Returns the
-/// reason otherwise.
+/// joints in order, be non-empty with a positive period, every value must be finite, and its
+/// first action within the joint limits (angles up to [`ANGLE_SATURATION_RAD`] outside, which
+/// are saturated to the range; velocities ×[`VELOCITY_SLACK`]; torques up to
+/// [`TORQUE_SATURATION_FACTOR`]× the limit, saturated to it). Returns the reason otherwise.
+///
+/// A later action beyond those limits cuts the chunk short there ([`Chunk::cut`] says why):
+/// the actions before it are kept. A regression's error grows along the chunk, and with long
+/// chunks (100 actions, 1 s) a prediction that runs past a joint's stop near its end made the
+/// whole chunk unusable (session 19: 668–1708 of 2000 chunks rejected, the arm held for
+/// 8–15 s); what the chunk says about the next few hundred milliseconds is still in range.
 pub fn check_chunk(
     bytes: &[u8],
     robot: &RobotId,
@@ -175,41 +184,37 @@ pub fn check_chunk(
             ));
         }
     }
-    for (k, j) in spec.joints().enumerate() {
-        for s in 0..steps {
-            let (a, v, t) = (
+    let joints: Vec<_> = spec.joints().collect();
+    let mut kept = steps;
+    let mut cut = None;
+    'steps: for s in 0..steps {
+        for (k, j) in joints.iter().enumerate() {
+            if let Some(why) = out_of_limits(
+                j,
                 m.angle[s * dof + k],
                 m.velocity[s * dof + k],
                 m.torque[s * dof + k],
-            );
-            if a < j.lower_rad - ANGLE_SATURATION_RAD || a > j.upper_rad + ANGLE_SATURATION_RAD {
-                return Err(format!(
-                    "{} angle {a:.3} rad at step {s} outside its limits [{:.3}, {:.3}]",
-                    j.name, j.lower_rad, j.upper_rad
-                ));
+            ) {
+                if s == 0 {
+                    return Err(format!("{why} at step 0"));
+                }
+                kept = s;
+                cut = Some(format!("{why} at step {s}"));
+                break 'steps;
             }
-            if v.abs() > j.max_velocity_rad_s * VELOCITY_SLACK {
-                return Err(format!(
-                    "{} velocity {v:.3} rad/s at step {s} over its limit {:.3}",
-                    j.name, j.max_velocity_rad_s
-                ));
-            }
-            if t.abs() > j.max_torque_nm * TORQUE_SATURATION_FACTOR {
-                return Err(format!(
-                    "{} torque {t:.3} N·m at step {s} over {TORQUE_SATURATION_FACTOR}× its \
-                     limit {:.3}",
-                    j.name, j.max_torque_nm
-                ));
-            }
-            m.angle[s * dof + k] = a.clamp(j.lower_rad, j.upper_rad);
-            m.torque[s * dof + k] = t.clamp(-j.max_torque_nm, j.max_torque_nm);
+            m.angle[s * dof + k] = m.angle[s * dof + k].clamp(j.lower_rad, j.upper_rad);
+            m.torque[s * dof + k] = m.torque[s * dof + k].clamp(-j.max_torque_nm, j.max_torque_nm);
         }
+    }
+    for v in [&mut m.angle, &mut m.velocity, &mut m.torque] {
+        v.truncate(kept * dof);
     }
     Ok(Chunk {
         t0_s: m.header.stamp.as_secs_f64(),
         period_s: m.period_s,
-        steps,
+        steps: kept,
         dof,
+        cut,
         angle: m.angle,
         velocity: m.velocity,
         torque: m.torque,
@@ -219,6 +224,29 @@ pub fn check_chunk(
         model_s: m.model_s,
         bytes: bytes.to_vec(),
     })
+}
+
+/// Why one action's (θ, θ̇, τ) of joint `j` is beyond what [`check_chunk`] accepts, if it is.
+fn out_of_limits(j: &JointSpec, a: f64, v: f64, t: f64) -> Option<String> {
+    if a < j.lower_rad - ANGLE_SATURATION_RAD || a > j.upper_rad + ANGLE_SATURATION_RAD {
+        return Some(format!(
+            "{} angle {a:.3} rad outside its limits [{:.3}, {:.3}]",
+            j.name, j.lower_rad, j.upper_rad
+        ));
+    }
+    if v.abs() > j.max_velocity_rad_s * VELOCITY_SLACK {
+        return Some(format!(
+            "{} velocity {v:.3} rad/s over its limit {:.3}",
+            j.name, j.max_velocity_rad_s
+        ));
+    }
+    if t.abs() > j.max_torque_nm * TORQUE_SATURATION_FACTOR {
+        return Some(format!(
+            "{} torque {t:.3} N·m over {TORQUE_SATURATION_FACTOR}× its limit {:.3}",
+            j.name, j.max_torque_nm
+        ));
+    }
+    None
 }
 
 /// The chunks that may still cover the present, oldest first, and the blend over them.
@@ -405,7 +433,41 @@ mod tests {
             "in-range values are untouched"
         );
         m.angle[3] = j4.lower_rad - ANGLE_SATURATION_RAD - 0.01;
-        assert!(check(&m).unwrap_err().contains("limits"));
+        let e = check(&m).unwrap_err();
+        assert!(e.contains("limits") && e.contains("step 0"), "{e}");
+    }
+
+    #[test]
+    fn a_chunk_beyond_the_limits_later_on_is_cut_short_there() {
+        let s = spec();
+        let dof = s.dof();
+        let j4 = s.joints().nth(3).unwrap().clone();
+        let j2 = s.joints().nth(1).unwrap().clone();
+        let m = chunk_msg("cell-1", 1.0, 20, 0.1);
+        assert!(check(&m).unwrap().cut.is_none());
+        // An angle past the saturation margin at step 7: steps 0..7 are kept, unchanged.
+        let mut past = m.clone();
+        past.angle[7 * dof + 3] = j4.lower_rad - ANGLE_SATURATION_RAD - 0.01;
+        let c = check(&past).unwrap();
+        assert_eq!(c.steps, 7);
+        assert_eq!(c.angle.len(), 7 * dof);
+        assert_eq!(c.velocity.len(), 7 * dof);
+        assert_eq!(c.torque.len(), 7 * dof);
+        assert_eq!(c.angle[..], m.angle[..7 * dof]);
+        let why = c.cut.as_deref().unwrap();
+        assert!(why.contains(&j4.name) && why.contains("step 7"), "{why}");
+        assert!((c.end_s() - 1.06).abs() < 1e-9);
+        // Torque and velocity too; the earliest offending step decides.
+        let mut far = m.clone();
+        far.torque[12 * dof + 1] = (TORQUE_SATURATION_FACTOR + 0.1) * j2.max_torque_nm;
+        far.velocity[4 * dof] = 10.0 * s.joints().next().unwrap().max_velocity_rad_s;
+        let c = check(&far).unwrap();
+        assert_eq!(c.steps, 4);
+        assert!(c.cut.unwrap().contains("velocity"));
+        // A non-finite value anywhere still rejects the whole chunk.
+        let mut nan = past;
+        nan.torque[19 * dof] = f64::NAN;
+        assert!(check(&nan).unwrap_err().contains("non-finite"));
     }
 
     #[test]

@@ -387,12 +387,13 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             None => "–".to_owned(),
         };
         let line = format!(
-            "{}  seed {}  {}  {}  chunks {} ok / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), {}",
+            "{}  seed {}  {}  {}  chunks {} ok ({} cut short) / {} rejected, hold {:.2} s, round trip p50/p99 {} (wire {}), {}",
             o.path.display(),
             o.seed,
             stages_text(o.stage_names, &o.stages),
             if o.success { "SUCCESS" } else { "FAILED" },
             o.chunks_accepted,
+            o.chunks_cut,
             o.chunks_rejected,
             o.hold_s,
             ms(o.round_trip_s),

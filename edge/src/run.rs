@@ -138,8 +138,11 @@ pub struct TrialOutcome {
     pub duration_s: f64,
     /// Chunks accepted / rejected.
     pub chunks_accepted: u64,
-    /// Chunks rejected (undecodable, wrong robot or shape, NaN, limits, from another trial).
+    /// Chunks rejected (undecodable, wrong robot or shape, NaN, limits at the first action,
+    /// from another trial).
     pub chunks_rejected: u64,
+    /// Accepted chunks cut short at their first action beyond the limits.
+    pub chunks_cut: u64,
     /// Time in hold [s].
     pub hold_s: f64,
     /// Round trip observation → chunk (edge wall clock): p50, p99 [s].
@@ -161,6 +164,7 @@ pub struct TrialOutcome {
 struct ChunkStats {
     accepted: AtomicU64,
     rejected: AtomicU64,
+    cut: AtomicU64,
     last_rejection: Mutex<String>,
 }
 
@@ -174,6 +178,13 @@ impl ChunkStats {
             .last_rejection
             .lock()
             .unwrap_or_else(PoisonError::into_inner) = why;
+    }
+
+    fn cut(&self, why: &str) {
+        let n = self.cut.fetch_add(1, Ordering::Relaxed);
+        if n < 3 || n.is_power_of_two() {
+            tracing::info!("action chunk #{} cut short: {why}", n + 1);
+        }
     }
 }
 
@@ -366,6 +377,9 @@ impl Trial<'_> {
                             stats.reject("answers an observation of an earlier trial".into());
                         }
                         Ok(c) => {
+                            if let Some(why) = &c.cut {
+                                stats.cut(why);
+                            }
                             if tx.try_send(c).is_err() {
                                 stats.reject("edge chunk queue full".into());
                             }
@@ -423,6 +437,7 @@ impl Trial<'_> {
             duration_s,
             chunks_accepted: lp.stats.accepted.load(Ordering::Relaxed),
             chunks_rejected: lp.stats.rejected.load(Ordering::Relaxed),
+            chunks_cut: lp.stats.cut.load(Ordering::Relaxed),
             hold_s: lp.hold_ticks as f64 * STEP_S,
             round_trip_s: percentiles(&mut lp.round_trips),
             wire_s: percentiles(&mut lp.wire),
