@@ -124,9 +124,11 @@ enum Command {
     },
     /// Run autonomous trials: the follower executes the action chunks a `bilat-brain serve`
     /// sends (over Zenoh) under the 4ch law, in real time (or in sim time with --lockstep);
-    /// holds safely when no valid chunk covers the present; one MCAP per trial (named
-    /// run-*.mcap) with the chunks and the controller state. The instruction is forwarded to
-    /// the brain, never interpreted here.
+    /// holds safely when no valid chunk covers the present (a chunk that is undecodable, for
+    /// another robot, non-finite or beyond the joint limits at its first action is rejected;
+    /// one beyond them later on is cut short there); one MCAP per trial (named run-*.mcap)
+    /// with the chunks and the controller state. The instruction is forwarded to the brain,
+    /// never interpreted here.
     Run {
         #[command(flatten)]
         cell: CellArgs,
