@@ -184,17 +184,12 @@ pub fn check_chunk(
             ));
         }
     }
-    let joints: Vec<_> = spec.joints().collect();
     let mut kept = steps;
     let mut cut = None;
     'steps: for s in 0..steps {
-        for (k, j) in joints.iter().enumerate() {
-            if let Some(why) = out_of_limits(
-                j,
-                m.angle[s * dof + k],
-                m.velocity[s * dof + k],
-                m.torque[s * dof + k],
-            ) {
+        for (k, j) in spec.joints().enumerate() {
+            let i = s * dof + k;
+            if let Some(why) = out_of_limits(j, m.angle[i], m.velocity[i], m.torque[i]) {
                 if s == 0 {
                     return Err(format!("{why} at step 0"));
                 }
@@ -202,8 +197,8 @@ pub fn check_chunk(
                 cut = Some(format!("{why} at step {s}"));
                 break 'steps;
             }
-            m.angle[s * dof + k] = m.angle[s * dof + k].clamp(j.lower_rad, j.upper_rad);
-            m.torque[s * dof + k] = m.torque[s * dof + k].clamp(-j.max_torque_nm, j.max_torque_nm);
+            m.angle[i] = m.angle[i].clamp(j.lower_rad, j.upper_rad);
+            m.torque[i] = m.torque[i].clamp(-j.max_torque_nm, j.max_torque_nm);
         }
     }
     for v in [&mut m.angle, &mut m.velocity, &mut m.torque] {

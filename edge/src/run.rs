@@ -141,7 +141,8 @@ pub struct TrialOutcome {
     /// Chunks rejected (undecodable, wrong robot or shape, NaN, limits at the first action,
     /// from another trial).
     pub chunks_rejected: u64,
-    /// Accepted chunks cut short at their first action beyond the limits.
+    /// Chunks cut short at their first action beyond the limits (counted as they are queued
+    /// for the loop; a chunk the queue could not take counts as rejected only).
     pub chunks_cut: u64,
     /// Time in hold [s].
     pub hold_s: f64,
@@ -377,11 +378,11 @@ impl Trial<'_> {
                             stats.reject("answers an observation of an earlier trial".into());
                         }
                         Ok(c) => {
-                            if let Some(why) = &c.cut {
-                                stats.cut(why);
-                            }
+                            let cut = c.cut.clone();
                             if tx.try_send(c).is_err() {
                                 stats.reject("edge chunk queue full".into());
+                            } else if let Some(why) = cut {
+                                stats.cut(&why);
                             }
                         }
                         Err(why) => stats.reject(why),
