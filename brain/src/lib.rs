@@ -10,6 +10,7 @@ pub use error::BrainError;
 
 pub mod act;
 pub mod bench;
+pub mod bench_serve;
 pub mod checkpoint;
 pub mod closed_loop;
 pub mod dataset;

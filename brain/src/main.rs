@@ -283,7 +283,9 @@ enum Command {
         net: NetArgs,
     },
     /// Round trip and throughput of `serve` on loopback: N simulated robots (each its own Zenoh
-    /// session) publishing observations at 100 Hz against one in-process server.
+    /// session, all in a child process, as edges are separate processes) publishing
+    /// observations at 100 Hz against one server; the round trip split into queue, model and
+    /// wire time, and the chunk rate every robot gets with batching.
     BenchServe {
         /// Checkpoint or ensemble folder (default: a randomly initialised cpu-config model at
         /// the demo's shapes).
@@ -298,6 +300,29 @@ enum Command {
         /// Hugging Face model folder of the checkpoint's encoder, if it is not in the cache.
         #[arg(long)]
         encoder_dir: Option<PathBuf>,
+        /// Run the simulated robots as sessions of this process, beside the server, instead of
+        /// in a child process (they then share this process's Zenoh runtime with the server).
+        #[arg(long)]
+        in_process: bool,
+    },
+    /// One round of `bench-serve`'s simulated robots (started by `bench-serve`).
+    #[command(hide = true)]
+    BenchServeRobots {
+        /// The checkpoint whose shapes the observations take.
+        #[arg(long)]
+        model: PathBuf,
+        /// The server's Zenoh endpoint.
+        #[arg(long)]
+        endpoint: String,
+        /// The round's number (robot names are `bench-<round>-<i>`).
+        #[arg(long)]
+        round: usize,
+        /// Robots.
+        #[arg(long)]
+        robots: usize,
+        /// Measured seconds.
+        #[arg(long)]
+        seconds: f64,
     },
     /// Validation L1 (z = 0) of a checkpoint on recordings it has not seen.
     EvalOffline {
@@ -709,8 +734,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             robots,
             seconds,
             encoder_dir,
+            in_process,
         } => {
-            bilat_brain::bench::run_serve(model, encoder_dir, &robots, seconds, workers)?;
+            use bilat_brain::bench_serve::{RobotsAt, run_serve};
+            let at = if in_process {
+                RobotsAt::InProcess
+            } else {
+                RobotsAt::ChildProcess
+            };
+            run_serve(model, encoder_dir, &robots, seconds, workers, at)?;
+            Ok(())
+        }
+        Command::BenchServeRobots {
+            model,
+            endpoint,
+            round,
+            robots,
+            seconds,
+        } => {
+            bilat_brain::bench_serve::run_robots(&model, &endpoint, round, robots, seconds)?;
             Ok(())
         }
         Command::Encoders => {
