@@ -76,14 +76,7 @@ pub fn demo_checkpoint(dir: &Path) -> Result<(), BrainError> {
     let meta = CheckpointMeta {
         format_version: FORMAT_VERSION,
         act,
-        norm: Normalization {
-            state_mean: vec![0.0; d],
-            state_std: vec![1.0; d],
-            action_mean: vec![0.0; d],
-            action_std: vec![1.0; d],
-            action_relative: Vec::new(),
-            language_mean: Vec::new(),
-        },
+        norm: Normalization::identity(d),
         encoder,
         cameras: spec.cameras.clone(),
         spec,

@@ -356,14 +356,7 @@ mod tests {
                 language_dim: encoder.dim,
                 ..ActConfig::cpu()
             },
-            norm: Normalization {
-                state_mean: vec![0.0; d],
-                state_std: vec![1.0; d],
-                action_mean: vec![0.0; d],
-                action_std: vec![1.0; d],
-                action_relative: Vec::new(),
-                language_mean: Vec::new(),
-            },
+            norm: Normalization::identity(d),
             encoder,
             spec,
             cameras: vec!["overhead".into()],

@@ -183,6 +183,19 @@ pub struct Normalization {
 }
 
 impl Normalization {
+    /// The identity for `d` state and action values (mean 0, std 1, every action absolute, no
+    /// language centring): for models that are timed or tested, not trained on data.
+    pub fn identity(d: usize) -> Self {
+        Self {
+            state_mean: vec![0.0; d],
+            state_std: vec![1.0; d],
+            action_mean: vec![0.0; d],
+            action_std: vec![1.0; d],
+            action_relative: Vec::new(),
+            language_mean: Vec::new(),
+        }
+    }
+
     /// `(x − mean) / std` in place.
     pub fn normalize_state(&self, x: &mut [f32]) {
         for (i, v) in x.iter_mut().enumerate() {
