@@ -12,3 +12,4 @@ pub mod controller;
 pub mod inspect;
 pub mod recorder;
 pub mod run;
+pub mod takeover;

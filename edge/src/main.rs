@@ -9,6 +9,7 @@ use bilat_edge::collect::{CollectConfig, Task, prepare_out, run_episode};
 use bilat_edge::controller::BilateralConfig;
 use bilat_edge::inspect::inspect;
 use bilat_edge::run::{BrainWatch, Lockstep, RunConfig, run_trial};
+use bilat_edge::takeover::TakeoverConfig;
 use bilat_schemas::keys::{RobotId, edge_liveliness};
 use bilat_schemas::net::{NetArgs, open_session};
 use clap::{Parser, Subcommand};
@@ -177,6 +178,19 @@ enum Command {
         /// Longest trial [s].
         #[arg(long, default_value_t = 20.0)]
         max_duration_s: f64,
+        /// DAgger-style data (cup stacking): at this sim time [s] the simulated operator takes
+        /// each trial over from wherever the policy left it — the follower holds while the
+        /// leader is brought to its pose, then the operator re-plans the rest of the task from
+        /// that state (from the lift with the cup in the grip, else from the reach) and
+        /// finishes it by teleoperation. That part is recorded as a demonstration
+        /// (takeover-*.mcap in --takeover-out) for `bilat-brain train --data`; one that does
+        /// not finish the task goes to failed/ inside it. The operator reads the instruction,
+        /// as in `collect`.
+        #[arg(long, value_name = "SECONDS")]
+        takeover_after: Option<f64>,
+        /// Folder of the takeover demonstrations [default: <--out>/takeover].
+        #[arg(long, value_name = "DIR", requires = "takeover_after")]
+        takeover_out: Option<PathBuf>,
         /// Print each trial's outcome as one JSON line too.
         #[arg(long)]
         json: bool,
@@ -312,6 +326,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             lockstep_latency_ms,
             wait_brain_s,
             max_duration_s,
+            takeover_after,
+            takeover_out,
             json,
             net,
         } => {
@@ -328,8 +344,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.lockstep = lockstep.then_some(Lockstep {
                 latency_s: lockstep_latency_ms / 1000.0,
             });
+            cfg.takeover = takeover_after.map(|after_s| TakeoverConfig {
+                after_s,
+                out: takeover_out.unwrap_or_else(|| cfg.cell.out.join("takeover")),
+            });
             cfg.validate()?;
             prepare_out(&cfg.cell.out)?;
+            if let Some(k) = &cfg.takeover {
+                prepare_out(&k.out)?;
+            }
             run_trials(&cfg, &net, json)
         }
         Command::Inspect { file, json } => {
@@ -361,6 +384,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut ok = 0;
+    let mut outcomes = Vec::new();
     for i in 0..cfg.cell.episodes {
         if brains.count() == 0 {
             bar.set_message(format!(
@@ -383,7 +407,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
         };
         let o = run_trial(cfg, i, &session, &brains, &progress)?;
         bar.inc(1);
-        ok += usize::from(o.success);
+        ok += usize::from(o.success && o.takeover.is_none());
         let ms = |v: Option<(f64, f64)>| match v {
             Some((a, b)) => format!("{:.1}/{:.1} ms", a * 1e3, b * 1e3),
             None => "–".to_owned(),
@@ -393,7 +417,11 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             o.path.display(),
             o.seed,
             stages_text(o.stage_names, &o.stages),
-            if o.success { "SUCCESS" } else { "FAILED" },
+            match (&o.takeover, o.success) {
+                (Some(_), _) => "TAKEN OVER",
+                (None, true) => "SUCCESS",
+                (None, false) => "FAILED",
+            },
             o.chunks_accepted,
             o.chunks_cut,
             o.chunks_rejected,
@@ -406,6 +434,22 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
                 format!("late ticks {}", o.late_ticks)
             }
         );
+        let line = match &o.takeover {
+            Some(k) => format!(
+                "{line}\n  taken over at {:.2} s (held from {:.2} s), from the {}: {}  {}  {}",
+                k.at_s,
+                k.began_s,
+                k.phase,
+                stages_text(o.stage_names, &k.stages),
+                if k.success {
+                    "demonstration"
+                } else {
+                    "FAILED (set aside)"
+                },
+                k.path.display()
+            ),
+            None => line,
+        };
         if bar.is_hidden() {
             println!("{line}");
         } else {
@@ -414,6 +458,7 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
         if json {
             println!("{}", serde_json::to_string(&o)?);
         }
+        outcomes.push(o);
     }
     bar.finish_and_clear();
     println!(
@@ -422,6 +467,20 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
         cfg.cell.task.success_text(),
         cfg.cell.out.display()
     );
+    if let Some(k) = &cfg.takeover {
+        let taken: Vec<_> = outcomes
+            .iter()
+            .filter_map(|o| o.takeover.as_ref())
+            .collect();
+        println!(
+            "{}/{} takeovers finished the task (demonstrations in {}); {} trials ended before {:.2} s",
+            taken.iter().filter(|t| t.success).count(),
+            taken.len(),
+            k.out.display(),
+            outcomes.len() - taken.len(),
+            k.after_s
+        );
+    }
     Ok(())
 }
 

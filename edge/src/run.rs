@@ -23,10 +23,12 @@ use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
 use bilat_schemas::msg::{EdgeStatus, Header, Time};
 use bilat_schemas::robot::RobotSpec;
 use bilat_sim::camera::{Camera, Renderer};
-use bilat_sim::cell::{Cell, StageTracker};
+use bilat_sim::cell::{Cell, StageTracker, TeleopOperator};
+use bilat_sim::omx;
+use bilat_sim::operator::{Operator, OperatorParams};
 use bilat_sim::sponge::SpongeTwistingCell;
 use bilat_sim::stages::{CupStages, SpongeStages};
-use bilat_sim::world::{CupStackingCell, Role, STEP_S};
+use bilat_sim::world::{ARM_DOF, CupStackingCell, Role, STEP_S};
 use zenoh::Wait as _;
 
 use crate::EdgeError;
@@ -35,6 +37,9 @@ use crate::collect::{CollectConfig, Task, begin_episode, finish_meta};
 use crate::controller::{BilateralController, Reference};
 use crate::recorder::{
     JointSample, Recorder, RecorderConfig, RecordingSummary, Tap, TapMsg, wall_clock_ns,
+};
+use crate::takeover::{
+    Planner, SYNC_MAX_S, TakeoverConfig, TakeoverOutcome, Teleop, sync_hold, sync_leader, synced,
 };
 
 /// Settings of an autonomous run.
@@ -56,6 +61,9 @@ pub struct RunConfig {
     pub query_every: u64,
     /// Sim-time trials instead of real time. Default `None` (real time).
     pub lockstep: Option<Lockstep>,
+    /// The simulated operator takes each trial over at a set time and records the rest as a
+    /// demonstration ([`crate::takeover`]). Default `None`.
+    pub takeover: Option<TakeoverConfig>,
 }
 
 /// Sim-time trials: no pacing to the wall clock; at every observation the loop waits (up to
@@ -84,6 +92,7 @@ impl RunConfig {
             settle_s: 0.5,
             query_every: 1,
             lockstep: None,
+            takeover: None,
         }
     }
 
@@ -116,6 +125,18 @@ impl RunConfig {
             return Err(EdgeError::Config(
                 "--query-every must be ≥ 1 (camera frames between observations)".into(),
             ));
+        }
+        if let Some(k) = &self.takeover {
+            k.validate()?;
+            if self.cell.task != Task::CupStacking {
+                return Err(EdgeError::Config(format!(
+                    "--takeover-after: only the cup-stacking operator can re-plan from a state a \
+                     policy reached; {} has no takeover yet",
+                    self.cell.task.name()
+                )));
+            }
+            // The takeover's operator is the simulated human, who reads the instruction.
+            self.cell.validate()?;
         }
         Ok(())
     }
@@ -158,6 +179,9 @@ pub struct TrialOutcome {
     pub path: std::path::PathBuf,
     /// Messages the recorder could not take (queue full) — should be 0.
     pub dropped: u64,
+    /// The operator's takeover, when the trial was taken over (its stages above include what
+    /// the operator did).
+    pub takeover: Option<TakeoverOutcome>,
 }
 
 /// Counters shared with the Zenoh callback.
@@ -313,9 +337,48 @@ pub fn run_trial(
         progress,
     };
     match cfg.cell.task {
-        Task::CupStacking => trial.run(CupStackingCell::new(seed), CupStages::default()),
-        Task::SpongeTwisting => trial.run(SpongeTwistingCell::new(seed), SpongeStages::default()),
+        Task::CupStacking => {
+            let planner = |cell: &CupStackingCell, t_s: f64, leader: &[f64]| {
+                cup_takeover(cfg, seed, cell, t_s, leader)
+            };
+            trial.run(
+                CupStackingCell::new(seed),
+                CupStages::default(),
+                Some(&planner),
+            )
+        }
+        Task::SpongeTwisting => {
+            trial.run(SpongeTwistingCell::new(seed), SpongeStages::default(), None)
+        }
     }
+}
+
+/// The cup operator taking over from the cell's state (see [`crate::takeover`]).
+fn cup_takeover(
+    cfg: &RunConfig,
+    seed: u64,
+    cell: &CupStackingCell,
+    t_s: f64,
+    leader: &[f64],
+) -> Result<Box<dyn TeleopOperator>, String> {
+    let intent = cfg.cell.task.intent(&cfg.cell.instruction)?;
+    let angle: [f64; ARM_DOF] = std::array::from_fn(|j| leader[j]);
+    let (mut follower, mut velocity) = ([0.0; ARM_DOF], [0.0; ARM_DOF]);
+    cell.read(Role::Follower, &mut follower, &mut velocity);
+    let op = Operator::take_over(
+        intent,
+        &cell.layout(),
+        cell.cup_centre_m(),
+        cell.cup_gripped(),
+        seed,
+        OperatorParams::default(),
+        &omx::NOMINAL_INERTIA_KG_M2,
+        cfg.cell.controller.force_gain,
+        t_s,
+        &angle,
+        &follower,
+    )?;
+    Ok(Box::new(op))
 }
 
 /// What one trial needs besides its cell and stage tracker.
@@ -331,10 +394,15 @@ struct Trial<'a> {
 impl Trial<'_> {
     /// The trial on any cell: the same chunk path, watchdog, controller and recording for every
     /// robot, sized from the cell's spec.
-    fn run<C, S>(self, mut cell: C, stages: S) -> Result<TrialOutcome, EdgeError>
+    fn run<C, S>(
+        self,
+        mut cell: C,
+        stages: S,
+        planner: Option<Planner<'_, C>>,
+    ) -> Result<TrialOutcome, EdgeError>
     where
         C: Cell,
-        S: StageTracker<C>,
+        S: StageTracker<C> + Default,
     {
         let cfg = self.cfg;
         let cell_cfg = &cfg.cell;
@@ -417,10 +485,38 @@ impl Trial<'_> {
             brains: self.brains,
             index: self.index,
             progress: self.progress,
+            lockstep: cfg.lockstep.is_some(),
         };
-        let (stages, duration_s, late_ticks) =
-            lp.run(cfg, &mut cell, stages, &mut controller, &mut renderer, &io);
+        let takeover = match (&cfg.takeover, planner) {
+            (Some(k), Some(planner)) => Some(TakeoverIo {
+                cfg: k,
+                planner,
+                seed,
+                spec: &spec,
+            }),
+            _ => None,
+        };
+        let LoopEnd {
+            stages,
+            duration_s,
+            late_ticks,
+            teleop,
+        } = lp.run(
+            cfg,
+            &mut cell,
+            stages,
+            &mut controller,
+            &mut renderer,
+            &io,
+            takeover.as_ref(),
+        )?;
         drop(sub);
+        let takeover = match (teleop, &cfg.takeover) {
+            (Some(t), Some(k)) => {
+                Some(t.finish::<C>(duration_s, &k.path(cell_cfg, self.index, true))?)
+            }
+            _ => None,
+        };
 
         let grasp_end = finish_meta(&mut meta, &stages, duration_s);
         tap.send(TapMsg::Meta {
@@ -446,6 +542,7 @@ impl Trial<'_> {
             lockstep: cfg.lockstep.is_some(),
             path,
             dropped: recording.dropped,
+            takeover,
         })
     }
 }
@@ -460,6 +557,37 @@ struct LoopIo<'a> {
     brains: &'a BrainWatch,
     index: usize,
     progress: Progress<'a>,
+    /// Recording messages are queued blocking (lockstep).
+    lockstep: bool,
+}
+
+/// What a takeover needs in the loop.
+struct TakeoverIo<'a, C> {
+    cfg: &'a TakeoverConfig,
+    planner: Planner<'a, C>,
+    seed: u64,
+    spec: &'a RobotSpec,
+}
+
+/// How the loop ended.
+struct LoopEnd<S> {
+    stages: S,
+    /// The trial's sim duration [s].
+    duration_s: f64,
+    late_ticks: u64,
+    /// The operator's part, when the trial was taken over (its demonstration still to be
+    /// finished).
+    teleop: Option<Box<Teleop<S>>>,
+}
+
+/// Who drives the trial.
+enum Control<S> {
+    /// The policy's chunks (or the watchdog's hold).
+    Policy,
+    /// The follower holds while the leader comes over (since sim time `since_s`).
+    Sync { since_s: f64, hold: Box<Reference> },
+    /// The operator, by teleoperation, recording a demonstration.
+    Teleop(Box<Teleop<S>>),
 }
 
 /// The state of the 1 kHz loop.
@@ -575,8 +703,8 @@ impl Loop {
         }
     }
 
-    /// The trial loop on any cell. Returns the stage tracker, the trial's sim duration [s] and
-    /// the number of late ticks.
+    /// The trial loop on any cell.
+    #[allow(clippy::too_many_arguments, clippy::too_many_lines)]
     fn run<C, S>(
         &mut self,
         cfg: &RunConfig,
@@ -585,33 +713,38 @@ impl Loop {
         controller: &mut BilateralController,
         renderer: &mut Renderer,
         io: &LoopIo<'_>,
-    ) -> (S, f64, u64)
+        takeover: Option<&TakeoverIo<'_, C>>,
+    ) -> Result<LoopEnd<S>, EdgeError>
     where
         C: Cell,
-        S: StageTracker<C>,
+        S: StageTracker<C> + Default,
     {
         let c = &cfg.cell;
         let ticks_per_frame = (1.0 / (c.camera_rate_hz * c.controller.period_s)).round() as u64;
-        let max_ticks = (c.max_duration_s / STEP_S) as u64;
+        let mut max_ticks = (c.max_duration_s / STEP_S) as u64;
         let n = cell.spec().dof();
         let (tap, limits) = (io.tap, io.limits);
+        let inertia = cell.nominal_inertia_kg_m2();
         // Every per-joint buffer is allocated once, here.
         let zeros = vec![0.0; n];
         let (mut ql, mut vl, mut qf, mut vf) =
             (zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone());
-        let (mut gl, mut gf, mut leader_tau) = (zeros.clone(), zeros.clone(), zeros);
+        let (mut gl, mut gf, mut leader_tau) = (zeros.clone(), zeros.clone(), zeros.clone());
+        let mut hand = zeros;
         let mut reference = Reference::zeros(n);
         let mut late = 0u64;
         let mut success_since: Option<f64> = None;
         let mut brain_was_alive = io.brains.count() > 0;
         let lockstep = cfg.lockstep.is_some();
+        let mut control: Control<S> = Control::Policy;
         // Ticks between observations (the recorder publishes every `query_every`-th frame).
         let ticks_per_observation = ticks_per_frame * cfg.query_every.max(1);
         cell.read_joints(Role::Follower, &mut qf, &mut vf);
         self.hold = Reference::hold(&qf);
         tap.put(self.status(0.0), lockstep);
         let start = Instant::now();
-        for tick in 0..max_ticks {
+        let mut tick = 0u64;
+        while tick < max_ticks {
             let t = tick as f64 * STEP_S;
             if !lockstep {
                 let deadline = start + Duration::from_micros(tick * 1000);
@@ -638,114 +771,228 @@ impl Loop {
             }
             self.blender.prune(t);
 
-            let alive = io.brains.count() > 0;
-            if brain_was_alive && !alive {
-                self.blender.clear();
-                self.delayed.clear();
-            }
-            brain_was_alive = alive;
-            let valid = alive && self.blender.reference(t, &mut reference);
-            let new_mode = if valid { Mode::Autonomous } else { Mode::Hold };
-            if new_mode != self.mode {
-                if new_mode == Mode::Hold {
-                    self.hold = Reference::hold(&qf);
-                    self.reason = if alive {
-                        match self.blender.horizon_s() {
-                            Some(h) => {
-                                format!("no valid chunk covers {t:.3} s (latest ends {h:.3} s)")
-                            }
-                            None => format!("no valid chunk covers {t:.3} s"),
-                        }
-                    } else {
-                        format!(
-                            "brain gone: no brain liveliness token at {t:.3} s ({:.2} ms after the token was lost)",
-                            io.brains.gone_ms_ago()
-                        )
-                    };
-                    tracing::warn!("{}: hold: {}", self.robot, self.reason);
-                } else {
-                    self.reason.clear();
-                    tracing::info!("{}: autonomous at {t:.3} s", self.robot);
-                }
-                self.mode = new_mode;
-                tap.put(self.status(t), lockstep);
-            }
-            if self.mode == Mode::Hold {
-                reference = self.hold;
-                self.hold_ticks += 1;
-            }
-            cell.gravity_model_nm(&qf, &mut gf);
-            let cmd = controller.follow(&reference, &qf, &gf, limits);
-            for (i, lim) in limits.iter().enumerate() {
-                self.max_ratio = self.max_ratio.max(cmd[i].abs() / lim);
-            }
-            // The leader arms are unused in autonomous mode: hold them up, damped.
             cell.gravity_model_nm(&ql, &mut gl);
-            for j in 0..n {
-                leader_tau[j] = gl[j] - 0.01 * vl[j];
+            cell.gravity_model_nm(&qf, &mut gf);
+            if let (Control::Policy, Some(k)) = (&control, takeover)
+                && t >= k.cfg.after_s
+            {
+                let last = (self.mode == Mode::Autonomous).then_some(&reference);
+                control = Control::Sync {
+                    since_s: t,
+                    hold: Box::new(sync_hold(&qf, last)),
+                };
+                tracing::info!("{}: the operator takes over at {t:.3} s", self.robot);
             }
-            cell.set_joint_torques(Role::Follower, &cmd[..n]);
+            if let Control::Sync { since_s, hold } = &control {
+                let target = &hold.angle[..n];
+                let on_frame = tick.is_multiple_of(ticks_per_frame);
+                if on_frame
+                    && (synced(target, &ql, &vl) || t - since_s >= SYNC_MAX_S)
+                    && let Some(k) = takeover
+                {
+                    let operator =
+                        (k.planner)(cell, t, &ql).map_err(|e| EdgeError::Sim(e.clone()))?;
+                    let path = k.cfg.path(c, io.index, false);
+                    let teleop = Teleop::start(
+                        c,
+                        k.spec,
+                        io.cameras,
+                        k.seed,
+                        operator,
+                        S::default(),
+                        *since_s,
+                        tick,
+                        path,
+                    )?;
+                    control = Control::Teleop(Box::new(teleop));
+                    // The operator finishes the task from here: a whole trial's time more.
+                    max_ticks = max_ticks.max(tick + (c.max_duration_s / STEP_S) as u64);
+                }
+            }
+
+            let mut follower_cmd = [0.0; crate::controller::MAX_JOINTS];
+            match &mut control {
+                Control::Policy => {
+                    self.policy_reference(t, &qf, io, &mut brain_was_alive, &mut reference);
+                    follower_cmd = controller.follow(&reference, &qf, &gf, limits);
+                    // The leader arms are unused in autonomous mode: hold them up, damped.
+                    for j in 0..n {
+                        leader_tau[j] = gl[j] - 0.01 * vl[j];
+                    }
+                }
+                Control::Sync { hold, .. } => {
+                    reference = **hold;
+                    follower_cmd = controller.follow(&reference, &qf, &gf, limits);
+                    sync_leader(
+                        controller,
+                        &inertia,
+                        &hold.angle[..n],
+                        &ql,
+                        &gl,
+                        &mut leader_tau,
+                    );
+                }
+                Control::Teleop(teleop) => {
+                    let cmd = controller.tick(&ql, &qf, &gl, &gf);
+                    let l = *controller.leader.state();
+                    teleop
+                        .operator
+                        .hand_torques(t, &ql, &l.velocity[..n], STEP_S, &mut hand);
+                    for j in 0..n {
+                        leader_tau[j] = cmd.leader[j] + hand[j];
+                    }
+                    follower_cmd[..n].copy_from_slice(&cmd.follower[..n]);
+                }
+            }
+            for (i, lim) in limits.iter().enumerate() {
+                self.max_ratio = self.max_ratio.max(follower_cmd[i].abs() / lim);
+            }
+            cell.set_joint_torques(Role::Follower, &follower_cmd[..n]);
             cell.set_joint_torques(Role::Leader, &leader_tau);
 
             let f = *controller.follower.state();
+            let follower =
+                JointSample::from_slices(&f.angle[..n], &f.velocity[..n], &f.torque[..n]);
+            let leader = if let Control::Teleop(teleop) = &control {
+                let l = *controller.leader.state();
+                let leader =
+                    JointSample::from_slices(&l.angle[..n], &l.velocity[..n], &l.torque[..n]);
+                teleop.joints(tick, leader, follower)?;
+                leader
+            } else {
+                JointSample::from_slices(
+                    &reference.angle[..n],
+                    &reference.velocity[..n],
+                    &reference.torque[..n],
+                )
+            };
             tap.put(
                 TapMsg::Joints {
                     stamp_ns,
-                    leader: JointSample::from_slices(
-                        &reference.angle[..n],
-                        &reference.velocity[..n],
-                        &reference.torque[..n],
-                    ),
-                    follower: JointSample::from_slices(
-                        &f.angle[..n],
-                        &f.velocity[..n],
-                        &f.torque[..n],
-                    ),
+                    leader,
+                    follower,
                 },
                 lockstep,
             );
-            if tick % ticks_per_frame == 0 {
+            if tick.is_multiple_of(ticks_per_frame) {
                 for (k, cam) in io.cameras.iter().enumerate() {
                     let mut rgb = vec![0u8; 3 * c.camera_width * c.camera_height];
                     renderer.render(cell, cam, &mut rgb);
+                    let (width, height) = (c.camera_width as u32, c.camera_height as u32);
+                    if let Control::Teleop(teleop) = &control {
+                        teleop.image(tick, k, width, height, rgb.clone())?;
+                    }
                     tap.put(
                         TapMsg::Image {
                             stamp_ns,
                             camera: k,
-                            width: c.camera_width as u32,
-                            height: c.camera_height as u32,
+                            width,
+                            height,
                             rgb,
                         },
                         lockstep,
                     );
                 }
             }
-            if lockstep && tick % ticks_per_observation == 0 {
+            if lockstep
+                && matches!(control, Control::Policy)
+                && tick.is_multiple_of(ticks_per_observation)
+            {
                 self.await_answer(t, stamp_ns, io);
             }
             cell.step_world();
             stages.update(cell);
-            if tick % 100 == 0 {
+            let mode = match &control {
+                Control::Policy => match self.mode {
+                    Mode::Autonomous => "autonomous",
+                    Mode::Hold => "hold",
+                },
+                Control::Sync { .. } => "takeover",
+                Control::Teleop(teleop) => teleop.operator.phase_name(),
+            };
+            if tick.is_multiple_of(100) {
                 tap.put(self.status(t), lockstep);
-                (io.progress)(
-                    io.index,
-                    t,
-                    match self.mode {
-                        Mode::Autonomous => "autonomous",
-                        Mode::Hold => "hold",
-                    },
-                );
+                (io.progress)(io.index, t, mode);
             }
-            if stages.all_reached() {
-                let since = *success_since.get_or_insert(t);
-                if t - since >= cfg.settle_s {
-                    break;
+            tick += 1;
+            match &mut control {
+                Control::Teleop(teleop) => {
+                    if teleop.after_step(cell, tick) {
+                        break;
+                    }
+                }
+                Control::Sync { .. } => {}
+                Control::Policy => {
+                    if stages.all_reached() {
+                        let since = *success_since.get_or_insert(t);
+                        if t - since >= cfg.settle_s {
+                            break;
+                        }
+                    }
                 }
             }
         }
         let end = cell.time_s();
         tap.put(self.status(end), lockstep);
-        (stages, end, late)
+        let teleop = match control {
+            Control::Teleop(t) => Some(t),
+            _ => None,
+        };
+        Ok(LoopEnd {
+            stages,
+            duration_s: end,
+            late_ticks: late,
+            teleop,
+        })
+    }
+
+    /// The policy's reference for sim time `t` (the blended chunks, or the watchdog's hold when
+    /// no valid chunk covers now or the brain is gone); switches and reports the mode.
+    fn policy_reference(
+        &mut self,
+        t: f64,
+        qf: &[f64],
+        io: &LoopIo<'_>,
+        brain_was_alive: &mut bool,
+        reference: &mut Reference,
+    ) {
+        let lockstep = io.lockstep;
+        let alive = io.brains.count() > 0;
+        if *brain_was_alive && !alive {
+            self.blender.clear();
+            self.delayed.clear();
+        }
+        *brain_was_alive = alive;
+        let valid = alive && self.blender.reference(t, reference);
+        let new_mode = if valid { Mode::Autonomous } else { Mode::Hold };
+        if new_mode != self.mode {
+            if new_mode == Mode::Hold {
+                self.hold = Reference::hold(qf);
+                self.reason = if alive {
+                    match self.blender.horizon_s() {
+                        Some(h) => {
+                            format!("no valid chunk covers {t:.3} s (latest ends {h:.3} s)")
+                        }
+                        None => format!("no valid chunk covers {t:.3} s"),
+                    }
+                } else {
+                    format!(
+                        "brain gone: no brain liveliness token at {t:.3} s ({:.2} ms after the token was lost)",
+                        io.brains.gone_ms_ago()
+                    )
+                };
+                tracing::warn!("{}: hold: {}", self.robot, self.reason);
+            } else {
+                self.reason.clear();
+                tracing::info!("{}: autonomous at {t:.3} s", self.robot);
+            }
+            self.mode = new_mode;
+            io.tap.put(self.status(t), lockstep);
+        }
+        if self.mode == Mode::Hold {
+            *reference = self.hold;
+            self.hold_ticks += 1;
+        }
     }
 }
 

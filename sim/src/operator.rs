@@ -115,6 +115,9 @@ pub const WAYPOINT_LIMIT_MARGIN_RAD: f64 = 0.1;
 /// so the demonstrations stay as they were.
 pub const REACH_HEIGHT_M: f64 = 0.07;
 
+/// Height above the cup's bottom at which the operator grips it (the grip centre) [m].
+pub const GRASP_HEIGHT_M: f64 = 0.045;
+
 /// Speed at which the operator closes the gripper in free space [rad/s of Joint5].
 pub const CLOSE_SPEED_RAD_S: f64 = 1.5;
 /// How hard the hand pushes per rad/s short of that speed [N·m·s/rad].
@@ -221,6 +224,14 @@ impl Phase {
     }
 }
 
+/// Where the script's cup is: the cup to pick (its centre's xy), and where it sits in the grip
+/// once held (the cup's centre less the grip centre; zero for the operator's own grasp).
+#[derive(Debug, Clone, Copy)]
+struct Target {
+    pick_xy_m: [f64; 2],
+    held_offset_m: Vector3<f64>,
+}
+
 /// The simulated operator.
 #[derive(Debug, Clone)]
 pub struct Operator {
@@ -255,6 +266,72 @@ impl Operator {
         inertia: &[f64; ARM_DOF],
         force_gain: f64,
     ) -> Result<Self, String> {
+        let at = Target {
+            pick_xy_m: layout.pick_m,
+            held_offset_m: Vector3::zeros(),
+        };
+        Self::plan(intent, layout, at, seed, params, inertia, force_gain)
+    }
+
+    /// The operator taking over a cell that something else (a policy) has driven to some
+    /// state (`bilat-edge run --takeover-after`, DAgger-style corrections): it re-plans the
+    /// rest of the script around the cup where it is now (`cup_xy_m`) and starts it at sim
+    /// time `t_s` from `leader_angle`, where the leader has been brought to the follower's
+    /// pose. With the cup `gripped` it starts at the lift, its squeeze already settled on the
+    /// cup, and it carries and places the *cup* where the script would: the hand's targets are
+    /// shifted by where the cup sits in this grip (the point [`GRASP_HEIGHT_M`] above the
+    /// bottom of the cup centred at `cup_m`, less the grip centre of `follower_angle`), which a
+    /// policy's grasp leaves off the operator's own. Otherwise it
+    /// starts at the reach, the gripper opening on the way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn take_over(
+        intent: GripIntent,
+        layout: &CupLayout,
+        cup_m: Vector3<f64>,
+        gripped: bool,
+        seed: u64,
+        params: OperatorParams,
+        inertia: &[f64; ARM_DOF],
+        force_gain: f64,
+        t_s: f64,
+        leader_angle: &[f64; ARM_DOF],
+        follower_angle: &[f64; ARM_DOF],
+    ) -> Result<Self, String> {
+        let grip = omx::grip_centre_m(&std::array::from_fn(|j| follower_angle[j]));
+        let at = Target {
+            pick_xy_m: [cup_m.x, cup_m.y],
+            held_offset_m: if gripped {
+                cup_m + Vector3::new(0.0, 0.0, GRASP_HEIGHT_M - crate::world::CUP_HEIGHT_M / 2.0)
+                    - grip
+            } else {
+                Vector3::zeros()
+            },
+        };
+        let mut op = Self::plan(intent, layout, at, seed, params, inertia, force_gain)?;
+        let first = if gripped { Phase::Lift } else { Phase::Reach };
+        op.phase_index = op
+            .waypoints
+            .iter()
+            .position(|w| w.0 == first)
+            .ok_or_else(|| format!("operator: the script has no {} phase", first.name()))?;
+        op.phase_start_s = t_s;
+        op.from = std::array::from_fn(|j| leader_angle[j]);
+        if gripped {
+            op.squeeze.contact_since_s = Some(t_s - SQUEEZE_RAMP_S);
+        }
+        Ok(op)
+    }
+
+    /// The script for a layout, the cup to pick and hold as `at` says.
+    fn plan(
+        intent: GripIntent,
+        layout: &CupLayout,
+        at: Target,
+        seed: u64,
+        params: OperatorParams,
+        inertia: &[f64; ARM_DOF],
+        force_gain: f64,
+    ) -> Result<Self, String> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0DE7_A70E);
         let (lo, hi) = match intent {
             GripIntent::Soft => params.soft_grip_nm,
@@ -277,11 +354,14 @@ impl Operator {
                 rng.random_range(-m..m) * 0.3,
             )
         };
-        let cup = Vector3::new(layout.pick_m[0], layout.pick_m[1], 0.045);
+        let cup = Vector3::new(at.pick_xy_m[0], at.pick_xy_m[1], GRASP_HEIGHT_M);
+        // The grip centre's targets while the cup is held: the cup's, less where it sits in the
+        // grip.
+        let held = |p: Vector3<f64>| p - at.held_offset_m;
         let radial = Vector3::new(cup.x, cup.y, 0.0).normalize();
         let place = Vector3::new(layout.place_m[0], layout.place_m[1], 0.0);
         let place_radial = place.normalize();
-        let rest_z = crate::world::BASE_CUP_HEIGHT_M + 0.045;
+        let rest_z = crate::world::BASE_CUP_HEIGHT_M + GRASP_HEIGHT_M;
         let pts: Vec<(Phase, Vector3<f64>, f64)> = vec![
             (
                 Phase::Reach,
@@ -293,22 +373,22 @@ impl Operator {
             (Phase::Close, cup + 0.002 * radial, 0.6),
             (
                 Phase::Lift,
-                cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005),
+                held(cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005)),
                 1.0,
             ),
             (
                 Phase::Carry,
-                place + Vector3::new(0.0, 0.0, rest_z + 0.025),
+                held(place + Vector3::new(0.0, 0.0, rest_z + 0.025)),
                 1.6,
             ),
             (
                 Phase::Lower,
-                place + Vector3::new(0.0, 0.0, rest_z + 0.001),
+                held(place + Vector3::new(0.0, 0.0, rest_z + 0.001)),
                 0.9,
             ),
             (
                 Phase::Release,
-                place + Vector3::new(0.0, 0.0, rest_z + 0.001),
+                held(place + Vector3::new(0.0, 0.0, rest_z + 0.001)),
                 0.5,
             ),
             (
@@ -523,5 +603,91 @@ mod tests {
         .expect("plan");
         assert_ne!(a.grip_target_nm(), b.grip_target_nm());
         assert!(a.grip_target_nm() < 0.05 && s.grip_target_nm() > 0.15);
+    }
+
+    /// The waypoint of `phase`: its angles' grip centre [m].
+    fn waypoint_m(op: &Operator, phase: Phase) -> Vector3<f64> {
+        let w = op.waypoints.iter().find(|w| w.0 == phase).expect("phase");
+        omx::grip_centre_m(&w.1)
+    }
+
+    fn take_over(gripped: bool, cup_m: Vector3<f64>, follower: &[f64; ARM_DOF]) -> Operator {
+        let layout = CupLayout::from_seed(4);
+        Operator::take_over(
+            GripIntent::Strong,
+            &layout,
+            cup_m,
+            gripped,
+            4,
+            OperatorParams::default(),
+            &omx::NOMINAL_INERTIA_KG_M2,
+            1.0,
+            7.5,
+            follower,
+            follower,
+        )
+        .expect("plan")
+    }
+
+    #[test]
+    fn a_takeover_with_the_cup_gripped_lifts_from_where_the_arm_is_and_places_the_cup() {
+        let layout = CupLayout::from_seed(4);
+        let own = Operator::new(
+            GripIntent::Strong,
+            &layout,
+            4,
+            OperatorParams::default(),
+            &omx::NOMINAL_INERTIA_KG_M2,
+            1.0,
+        )
+        .expect("plan");
+        // A policy's grasp: the grip centre 2 cm below and 1 cm beside the operator's own
+        // grasp point of a cup lifted 3 cm.
+        let grasp_point = Vector3::new(layout.pick_m[0], layout.pick_m[1], GRASP_HEIGHT_M + 0.03);
+        let cup_m =
+            grasp_point - Vector3::new(0.0, 0.0, GRASP_HEIGHT_M - crate::world::CUP_HEIGHT_M / 2.0);
+        let grip = grasp_point + Vector3::new(0.01, 0.0, -0.02);
+        let (q, _) = omx::inverse_kinematics_within_limits(&grip, 0.0).expect("reachable");
+        let follower = [q[0], q[1], q[2], q[3], 2.6];
+        let op = take_over(true, cup_m, &follower);
+        assert_eq!(op.phase(), Phase::Lift);
+        assert_eq!(op.phase_start_s, 7.5);
+        assert_eq!(op.from, q, "the script starts where the leader is");
+        // Every held target is shifted by where the cup sits in this grip, so the cup goes
+        // where the operator's own grasp would take it.
+        let offset = grasp_point - grip;
+        for phase in [Phase::Carry, Phase::Lower, Phase::Release] {
+            let shifted = waypoint_m(&op, phase) + offset;
+            let e = (shifted - waypoint_m(&own, phase)).norm();
+            assert!(e < 1e-3, "{phase:?}: {e} m off the operator's own target");
+        }
+        // The hand squeezes at once, as it was when it took the leader (no ramp from zero).
+        let mut op = op;
+        let velocity = [0.0; ARM_DOF];
+        let tau = op.hand_torque(7.5, &follower, &velocity, 0.001);
+        let grip_nm = op.grip_target_nm();
+        assert!(
+            (tau[4] - grip_nm).abs() < 0.05 * grip_nm,
+            "{} N·m against {grip_nm}",
+            tau[4]
+        );
+    }
+
+    #[test]
+    fn a_takeover_with_the_cup_not_gripped_reaches_for_it_where_it_stands() {
+        // The cup pushed 2 cm along +y from its layout position; the arm somewhere above.
+        let layout = CupLayout::from_seed(4);
+        let cup_m = Vector3::new(layout.pick_m[0], layout.pick_m[1] + 0.02, 0.04);
+        let follower = [0.3, -0.5, 0.3, 0.2, 1.0];
+        let op = take_over(false, cup_m, &follower);
+        assert_eq!(op.phase(), Phase::Reach);
+        let approach = waypoint_m(&op, Phase::Approach);
+        let radial = Vector3::new(cup_m.x, cup_m.y, 0.0).normalize();
+        let expected = Vector3::new(cup_m.x, cup_m.y, GRASP_HEIGHT_M) + 0.002 * radial;
+        assert!(
+            (approach - expected).norm() < 1e-3,
+            "approach {approach:?}, the cup's grasp point {expected:?}"
+        );
+        assert!(op.squeeze.contact_since_s.is_none());
     }
 }

@@ -41,10 +41,7 @@ impl CupStages {
     pub fn update(&mut self, cell: &CupStackingCell) {
         let t = cell.time_s();
         let fingers = cell.fingers_on_cup();
-        let forces = cell.finger_forces_n();
-        // A grip: both fingers on the cup, each pressing with more than GRIP_FORCE_N.
-        let gripped =
-            fingers[0] && fingers[1] && forces[0] > GRIP_FORCE_N && forces[1] > GRIP_FORCE_N;
+        let gripped = cell.cup_gripped();
         let cup = cell.cup_centre_m();
         let bottom_z = cup.z - CUP_HEIGHT_M / 2.0;
         let place = cell.layout().place_m;

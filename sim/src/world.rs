@@ -479,6 +479,17 @@ impl CupStackingCell {
         })
     }
 
+    /// Whether the follower grips the cup: both fingers on it, each pressing with more than
+    /// [`crate::stages::GRIP_FORCE_N`].
+    pub fn cup_gripped(&self) -> bool {
+        let forces = self.finger_forces_n();
+        let fingers = self.fingers_on_cup();
+        fingers[0]
+            && fingers[1]
+            && forces[0] > crate::stages::GRIP_FORCE_N
+            && forces[1] > crate::stages::GRIP_FORCE_N
+    }
+
     /// Whether the cup touches each base cup.
     pub fn cup_on_base_cups(&self) -> [bool; 2] {
         std::array::from_fn(|k| {

@@ -1,0 +1,172 @@
+//! Black-box test of `bilat-edge run --takeover-after` (DAgger-style data): the perfect
+//! policy of `closed_loop_replay.rs` drives a lockstep trial, and at the set sim time the
+//! simulated operator takes over from wherever the arm is — once with the cup in the grip
+//! (the operator lifts, carries and places it), once during the reach (the operator re-plans
+//! the whole pick) — and finishes the task by teleoperation. Each takeover is a demonstration
+//! of its own: finished, stacked, its clock starting at the takeover, the leader starting on
+//! the follower's pose, the instructed grip. The sponge cell, which has no takeover, is
+//! refused with a message that says so.
+#![allow(missing_docs)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use bilat_schemas::episode::mcap_files;
+use bilat_schemas::msg::{EpisodeMeta, Image, JointState};
+
+mod common;
+use common::replay::{ReplayBrain, demonstration, grasp_torque_nm, topic};
+use common::{bin, text, tmp};
+
+/// One lockstep trial served by `brain`, taken over at `after_s`; its `--json` outcome.
+fn taken_over_trial(
+    brain: &ReplayBrain,
+    leader: &[JointState],
+    (robot, instruction, seed): (&str, &str, &str),
+    after_s: f64,
+    out: &Path,
+    takeovers: &Path,
+) -> serde_json::Value {
+    let child = Command::new(bin("bilat-edge"))
+        .args(["run", "--lockstep", "--json"])
+        .args(["--instruction", instruction, "--robot-id", robot])
+        .args(["--seed", seed, "--trials", "1", "--wait-brain-s", "20"])
+        .args(["--takeover-after", &after_s.to_string()])
+        .arg("--takeover-out")
+        .arg(takeovers)
+        .args(["--connect", &brain.endpoint, "--out"])
+        .arg(out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn bilat-edge run --takeover-after");
+    brain.serve(leader, instruction, Duration::from_mins(2));
+    let output = child.wait_with_output().expect("edge exits");
+    let log = text(&output);
+    assert!(output.status.success(), "{log}");
+    assert!(log.contains("1/1 takeovers finished the task"), "{log}");
+    String::from_utf8_lossy(&output.stdout)
+        .lines()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .unwrap_or_else(|| panic!("no JSON trial line:\n{log}"))
+}
+
+/// Checks one takeover's demonstration; returns its file.
+fn check_demonstration(trial: &serde_json::Value, phase: &str, takeovers: &Path) -> PathBuf {
+    let k = &trial["takeover"];
+    assert_eq!(k["phase"], serde_json::json!(phase), "{trial}");
+    assert_eq!(k["success"], serde_json::json!(true), "{trial}");
+    let (began, at) = (
+        k["began_s"].as_f64().expect("began_s"),
+        k["at_s"].as_f64().expect("at_s"),
+    );
+    assert!(at > began && at - began <= 1.5 + 1e-9, "{trial}");
+    let path = PathBuf::from(k["path"].as_str().expect("path"));
+    assert_eq!(
+        mcap_files(takeovers).expect("takeover dir"),
+        vec![path.clone()]
+    );
+    assert!(
+        mcap_files(&takeovers.join("failed")).map_or(true, |f| f.is_empty()),
+        "a failed takeover was set aside"
+    );
+
+    let meta: Vec<EpisodeMeta> = topic(&path, "/episode/meta");
+    let m = meta.last().expect("final meta");
+    assert!(m.finished && m.success, "{m:?}");
+    assert_eq!(m.mode, "takeover");
+    assert!(
+        m.stage_time_s
+            .iter()
+            .all(|t| *t >= 0.0 && *t < m.duration_s),
+        "{m:?}"
+    );
+    let follower: Vec<JointState> = topic(&path, "/follower/joint_state");
+    let leader: Vec<JointState> = topic(&path, "/leader/joint_state");
+    assert_eq!(follower.len(), leader.len());
+    assert_eq!(
+        follower[0].header.stamp.as_secs_f64(),
+        0.0,
+        "the clock starts at the takeover"
+    );
+    let ticks = (m.duration_s * 1000.0).round() as usize;
+    assert!(
+        follower.len().abs_diff(ticks) <= 1,
+        "{} ticks in {} s",
+        follower.len(),
+        m.duration_s
+    );
+    // The leader was brought to the follower's pose before the operator's hand took it.
+    for (l, f) in leader[0].position.iter().zip(&follower[0].position) {
+        assert!(
+            (l - f).abs() < 0.03,
+            "leader {:?}, follower {:?}",
+            leader[0].position,
+            follower[0].position
+        );
+    }
+    let frames: Vec<Image> = topic(&path, "/camera/overhead");
+    assert_eq!(
+        frames.len(),
+        ticks.div_ceil(10),
+        "one frame per 10 ms from the first tick"
+    );
+    path
+}
+
+#[test]
+fn the_operator_takes_a_trial_over_and_finishes_it_as_a_demonstration() {
+    let robot = "takeover-1";
+    let (instruction, seed) = ("strongly grasp the cup", "7");
+    let demo_dir = tmp("takeover-demo");
+    let (demo, leader) = demonstration("cup-stacking", instruction, 7, &demo_dir);
+    let meta: Vec<EpisodeMeta> = topic(&demo, "/episode/meta");
+    let grasped_s = meta.last().expect("meta").grasp_start_s;
+    assert!(grasped_s > 2.0, "grasp at {grasped_s} s");
+
+    let brain = ReplayBrain::start(28_000, robot);
+    let id = (robot, instruction, seed);
+
+    // With the cup in the grip: the operator lifts, carries and places it.
+    let (out, takeovers) = (tmp("takeover-run-grip"), tmp("takeover-grip"));
+    let trial = taken_over_trial(&brain, &leader, id, grasped_s + 0.3, &out, &takeovers);
+    let held = check_demonstration(&trial, "lift", &takeovers);
+    let grip_nm = grasp_torque_nm(&held, &[4]);
+    assert!(
+        (0.15..0.20).contains(&grip_nm),
+        "the strong operator's grip: {grip_nm} N·m"
+    );
+    // The trial's own recording stays in --out, with the trial's clock.
+    let runs = mcap_files(&out).expect("out");
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    assert!(
+        runs[0]
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().starts_with("run-"))
+    );
+
+    // During the reach: the operator re-plans the pick.
+    let (out, takeovers) = (tmp("takeover-run-reach"), tmp("takeover-reach"));
+    let trial = taken_over_trial(&brain, &leader, id, 1.0, &out, &takeovers);
+    check_demonstration(&trial, "reach", &takeovers);
+}
+
+#[test]
+fn the_sponge_cell_has_no_takeover_and_says_so() {
+    let out = tmp("takeover-sponge");
+    let output = Command::new(bin("bilat-edge"))
+        .args(["run", "--task", "sponge-twisting"])
+        .args(["--instruction", "softly twist the sponge"])
+        .args(["--takeover-after", "5", "--wait-brain-s", "0", "--out"])
+        .arg(&*out)
+        .output()
+        .expect("bilat-edge run");
+    let log = text(&output);
+    assert_eq!(output.status.code(), Some(1), "{log}");
+    assert!(
+        log.contains("--takeover-after") && log.contains("cup-stacking"),
+        "{log}"
+    );
+    assert!(!log.contains("panicked"), "{log}");
+}
