@@ -448,7 +448,12 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
                 },
                 k.path.display()
             ),
-            None => line,
+            None => match &o.takeover_refused {
+                Some(why) => {
+                    format!("{line}\n  not taken over: the operator could not re-plan {why}")
+                }
+                None => line,
+            },
         };
         if bar.is_hidden() {
             println!("{line}");
@@ -473,12 +478,19 @@ fn run_trials(cfg: &RunConfig, net: &NetArgs, json: bool) -> anyhow::Result<()> 
             .filter_map(|o| o.takeover.as_ref())
             .collect();
         println!(
-            "{}/{} takeovers finished the task (demonstrations in {}); {} trials ended before {:.2} s",
+            "{}/{} takeovers finished the task (demonstrations in {}); {} trials ended before {:.2} s, {} could not be taken over",
             taken.iter().filter(|t| t.success).count(),
             taken.len(),
             k.out.display(),
-            outcomes.len() - taken.len(),
-            k.after_s
+            outcomes
+                .iter()
+                .filter(|o| o.takeover.is_none() && o.takeover_refused.is_none())
+                .count(),
+            k.after_s,
+            outcomes
+                .iter()
+                .filter(|o| o.takeover_refused.is_some())
+                .count()
         );
     }
     Ok(())

@@ -182,6 +182,9 @@ pub struct TrialOutcome {
     /// The operator's takeover, when the trial was taken over (its stages above include what
     /// the operator did).
     pub takeover: Option<TakeoverOutcome>,
+    /// Why the operator could not take the trial over (it could not re-plan from the state,
+    /// e.g. the cup out of reach); the policy went on with the trial.
+    pub takeover_refused: Option<String>,
 }
 
 /// Counters shared with the Zenoh callback.
@@ -476,6 +479,7 @@ impl Trial<'_> {
             max_ratio: 0.0,
             stats,
             robot,
+            takeover_refused: None,
         };
         let io = LoopIo {
             cameras: &cameras,
@@ -543,6 +547,7 @@ impl Trial<'_> {
             path,
             dropped: recording.dropped,
             takeover,
+            takeover_refused: lp.takeover_refused.take(),
         })
     }
 }
@@ -607,6 +612,8 @@ struct Loop {
     max_ratio: f64,
     stats: Arc<ChunkStats>,
     robot: RobotId,
+    /// Why the operator could not take the trial over, when it could not.
+    takeover_refused: Option<String>,
 }
 
 impl Loop {
@@ -775,6 +782,7 @@ impl Loop {
             cell.gravity_model_nm(&qf, &mut gf);
             if let (Control::Policy, Some(k)) = (&control, takeover)
                 && t >= k.cfg.after_s
+                && self.takeover_refused.is_none()
             {
                 let last = (self.mode == Mode::Autonomous).then_some(&reference);
                 control = Control::Sync {
@@ -790,23 +798,35 @@ impl Loop {
                     && (synced(target, &ql, &vl) || t - since_s >= SYNC_MAX_S)
                     && let Some(k) = takeover
                 {
-                    let operator =
-                        (k.planner)(cell, t, &ql).map_err(|e| EdgeError::Sim(e.clone()))?;
-                    let path = k.cfg.path(c, io.index, false);
-                    let teleop = Teleop::start(
-                        c,
-                        k.spec,
-                        io.cameras,
-                        k.seed,
-                        operator,
-                        S::default(),
-                        *since_s,
-                        tick,
-                        path,
-                    )?;
-                    control = Control::Teleop(Box::new(teleop));
-                    // The operator finishes the task from here: a whole trial's time more.
-                    max_ticks = max_ticks.max(tick + (c.max_duration_s / STEP_S) as u64);
+                    match (k.planner)(cell, t, &ql) {
+                        Ok(operator) => {
+                            let path = k.cfg.path(c, io.index, false);
+                            let teleop = Teleop::start(
+                                c,
+                                k.spec,
+                                io.cameras,
+                                k.seed,
+                                operator,
+                                S::default(),
+                                *since_s,
+                                tick,
+                                path,
+                            )?;
+                            control = Control::Teleop(Box::new(teleop));
+                            // The operator finishes the task from here: a trial's time more.
+                            max_ticks = max_ticks.max(tick + (c.max_duration_s / STEP_S) as u64);
+                        }
+                        Err(why) => {
+                            // E.g. the cup knocked out of reach: no demonstration from here;
+                            // the policy goes on with the trial.
+                            tracing::warn!(
+                                "{}: the operator cannot take over at {t:.3} s: {why}",
+                                self.robot
+                            );
+                            self.takeover_refused = Some(format!("at {t:.2} s: {why}"));
+                            control = Control::Policy;
+                        }
+                    }
                 }
             }
 

@@ -689,5 +689,23 @@ mod tests {
             "approach {approach:?}, the cup's grasp point {expected:?}"
         );
         assert!(op.squeeze.contact_since_s.is_none());
+        // A cup knocked against the robot's base is out of the script's reach: an error that
+        // says which waypoint (the edge then leaves the trial to the policy).
+        let layout = CupLayout::from_seed(4);
+        let e = Operator::take_over(
+            GripIntent::Soft,
+            &layout,
+            Vector3::new(0.01, 0.004, 0.04),
+            false,
+            4,
+            OperatorParams::default(),
+            &omx::NOMINAL_INERTIA_KG_M2,
+            1.0,
+            10.0,
+            &follower,
+            &follower,
+        )
+        .expect_err("out of reach");
+        assert!(e.contains("out of reach"), "{e}");
     }
 }
