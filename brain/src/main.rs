@@ -685,11 +685,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     report.last_val_l1.map_or("-".into(), |v| format!("{v:.4}")),
                     member_out.display()
                 );
-                trained.push(PathBuf::from(format!("member-{i}")));
+                if report.interrupted && !trained.is_empty() {
+                    // A barely trained member would pull the ensemble's mean off what the
+                    // finished ones predict: it stays out (its checkpoint resumes).
+                    println!(
+                        "{} left out of the ensemble: stopped after {} of {steps} steps (train again with --resume to finish it)",
+                        member_out.display(),
+                        report.steps
+                    );
+                } else {
+                    trained.push(PathBuf::from(format!("member-{i}")));
+                }
             }
             if members > 1 {
-                // Every member trained so far, an interrupted one included (it saved a usable
-                // checkpoint), so that a stopped run still serves.
+                // Every member finished so far; an interrupted first member too (it saved a
+                // usable checkpoint), so that a stopped run still serves.
                 checkpoint::write_ensemble(&out, &trained)?;
                 println!(
                     "ensemble of {} member(s) in {}{}",

@@ -265,3 +265,94 @@ fn missing_encoder_files_and_bad_arguments_are_explained() {
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("hashed"), "{}", text(&o));
 }
+
+/// Ctrl-C while the second member of an ensemble trains: the first member is the ensemble, the
+/// interrupted one stays out of `ensemble.json` (a barely trained member would pull the mean
+/// off) with its checkpoint, and `--resume` finishes it and brings it in.
+#[test]
+fn an_interrupted_member_stays_out_of_the_ensemble_until_it_is_finished() {
+    use std::io::{BufRead as _, BufReader};
+    use std::process::Stdio;
+
+    let dir = tmp("brain-interrupted-member");
+    let data = dir.join("data");
+    for (instruction, seed) in [("softly grasp the cup", 1), ("strongly grasp the cup", 1)] {
+        common::collect("cup-stacking", instruction, 1, seed, &data);
+    }
+    let ens = dir.join("ensemble");
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "train",
+            "--data",
+            data.to_str().expect("utf8"),
+            "--encoder",
+            "none",
+        ];
+        a.extend_from_slice(&["--out", ens.to_str().expect("utf8"), "--members", "2"]);
+        a.extend_from_slice(&[
+            "--steps",
+            "30",
+            "--eval-every",
+            "30",
+            "--checkpoint-every",
+            "10",
+        ]);
+        a.extend_from_slice(extra);
+        a.into_iter().map(str::to_owned).collect::<Vec<_>>()
+    };
+    let mut child = Command::new(bin("bilat-brain"))
+        .args(args(&[]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("bilat-brain train");
+    let stdout = BufReader::new(child.stdout.take().expect("stdout"));
+    let mut seen = Vec::new();
+    for line in stdout.lines() {
+        let line = line.expect("line");
+        let second = line.starts_with("member 2/2");
+        seen.push(line);
+        if second {
+            let pid = child.id().to_string();
+            let k = Command::new("kill")
+                .args(["-INT", &pid])
+                .status()
+                .expect("kill");
+            assert!(k.success());
+        }
+    }
+    let status = child.wait().expect("train exits");
+    let log = seen.join("\n");
+    assert!(status.success(), "{log}");
+    assert!(
+        log.contains("member-1 left out of the ensemble: stopped after"),
+        "{log}"
+    );
+    assert!(log.contains("ensemble of 1 member(s)"), "{log}");
+    let listed =
+        |p: &Path| std::fs::read_to_string(p.join("ensemble.json")).expect("ensemble.json");
+    let json = listed(&ens);
+    assert!(
+        json.contains("member-0") && !json.contains("member-1"),
+        "{json}"
+    );
+    assert!(
+        ens.join("member-1/model.safetensors").exists(),
+        "its checkpoint is kept"
+    );
+
+    let o = brain(
+        &args(&["--resume"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("ensemble of 2 member(s)"), "{t}");
+    let json = listed(&ens);
+    assert!(
+        json.contains("member-0") && json.contains("member-1"),
+        "{json}"
+    );
+}
