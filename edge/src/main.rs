@@ -181,11 +181,11 @@ enum Command {
         /// DAgger-style data (cup stacking): at this sim time [s] the simulated operator takes
         /// each trial over from wherever the policy left it — the follower holds while the
         /// leader is brought to its pose, then the operator re-plans the rest of the task from
-        /// that state (from the lift with the cup in the grip, else from the reach) and
-        /// finishes it by teleoperation. That part is recorded as a demonstration
-        /// (takeover-*.mcap in --takeover-out) for `bilat-brain train --data`; one that does
-        /// not finish the task goes to failed/ inside it. The operator reads the instruction,
-        /// as in `collect`.
+        /// that state (from the close with the cup in the grip: the grip felt to settle, then
+        /// the lift; else from the reach) and finishes it by teleoperation. That part is
+        /// recorded as a demonstration (takeover-*.mcap in --takeover-out) for `bilat-brain
+        /// train --data`; one that does not finish the task goes to failed/ inside it. The
+        /// operator reads the instruction, as in `collect`.
         #[arg(long, value_name = "SECONDS")]
         takeover_after: Option<f64>,
         /// Folder of the takeover demonstrations [default: <--out>/takeover].

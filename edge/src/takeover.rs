@@ -163,7 +163,7 @@ pub struct TakeoverOutcome {
     pub began_s: f64,
     /// Sim time the operator's hand took the leader (the demonstration's time 0) [s].
     pub at_s: f64,
-    /// The script phase the operator started at (`lift` with the cup in the grip, else
+    /// The script phase the operator started at (`close` with the cup in the grip, else
     /// `reach`).
     pub phase: &'static str,
     /// Each stage's time in the demonstration (from its start) [s].

@@ -277,11 +277,12 @@ impl Operator {
     /// state (`bilat-edge run --takeover-after`, DAgger-style corrections): it re-plans the
     /// rest of the script around the cup where it is now (`cup_xy_m`) and starts it at sim
     /// time `t_s` from `leader_angle`, where the leader has been brought to the follower's
-    /// pose. With the cup `gripped` it starts at the lift, its squeeze already settled on the
-    /// cup, and it carries and places the *cup* where the script would: the hand's targets are
-    /// shifted by where the cup sits in this grip (the point [`GRASP_HEIGHT_M`] above the
-    /// bottom of the cup centred at `cup_m`, less the grip centre of `follower_angle`), which a
-    /// policy's grasp leaves off the operator's own. Otherwise it
+    /// pose. With the cup `gripped` it starts at the close — holding the cup where it is,
+    /// squeezing with the intended grip at once, until it feels the grip settle, as after its
+    /// own grasp — then lifts, and it carries and places the *cup* where the script would: the
+    /// hand's targets are shifted by where the cup sits in this grip (the point
+    /// [`GRASP_HEIGHT_M`] above the bottom of the cup centred at `cup_m`, less the grip centre
+    /// of `follower_angle`), which a policy's grasp leaves off the operator's own. Otherwise it
     /// starts at the reach, the gripper opening on the way.
     #[allow(clippy::too_many_arguments)]
     pub fn take_over(
@@ -308,7 +309,10 @@ impl Operator {
             },
         };
         let mut op = Self::plan(intent, layout, at, seed, params, inertia, force_gain)?;
-        let first = if gripped { Phase::Lift } else { Phase::Reach };
+        // With the cup in the grip the operator does what it does after its own grasp: it
+        // holds until it feels the grip settle, then lifts. Lifting at once taught a policy to
+        // lift from the grasp pose before its fingers had closed (session 28).
+        let first = if gripped { Phase::Close } else { Phase::Reach };
         op.phase_index = op
             .waypoints
             .iter()
@@ -370,7 +374,7 @@ impl Operator {
             ),
             (Phase::PreGrasp, cup - 0.075 * radial + jitter(0.004), 0.9),
             (Phase::Approach, cup + 0.002 * radial, 0.9),
-            (Phase::Close, cup + 0.002 * radial, 0.6),
+            (Phase::Close, held(cup + 0.002 * radial), 0.6),
             (
                 Phase::Lift,
                 held(cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005)),
@@ -630,7 +634,7 @@ mod tests {
     }
 
     #[test]
-    fn a_takeover_with_the_cup_gripped_lifts_from_where_the_arm_is_and_places_the_cup() {
+    fn a_takeover_with_the_cup_gripped_closes_and_lifts_from_where_the_arm_is_and_places_the_cup() {
         let layout = CupLayout::from_seed(4);
         let own = Operator::new(
             GripIntent::Strong,
@@ -650,13 +654,13 @@ mod tests {
         let (q, _) = omx::inverse_kinematics_within_limits(&grip, 0.0).expect("reachable");
         let follower = [q[0], q[1], q[2], q[3], 2.6];
         let op = take_over(true, cup_m, &follower);
-        assert_eq!(op.phase(), Phase::Lift);
+        assert_eq!(op.phase(), Phase::Close);
         assert_eq!(op.phase_start_s, 7.5);
         assert_eq!(op.from, q, "the script starts where the leader is");
         // Every held target is shifted by where the cup sits in this grip, so the cup goes
         // where the operator's own grasp would take it.
         let offset = grasp_point - grip;
-        for phase in [Phase::Carry, Phase::Lower, Phase::Release] {
+        for phase in [Phase::Close, Phase::Carry, Phase::Lower, Phase::Release] {
             let shifted = waypoint_m(&op, phase) + offset;
             let e = (shifted - waypoint_m(&own, phase)).norm();
             assert!(e < 1e-3, "{phase:?}: {e} m off the operator's own target");

@@ -1,11 +1,11 @@
 //! Black-box test of `bilat-edge run --takeover-after` (DAgger-style data): the perfect
 //! policy of `closed_loop_replay.rs` drives a lockstep trial, and at the set sim time the
 //! simulated operator takes over from wherever the arm is — once with the cup in the grip
-//! (the operator lifts, carries and places it), once during the reach (the operator re-plans
-//! the whole pick) — and finishes the task by teleoperation. Each takeover is a demonstration
-//! of its own: finished, stacked, its clock starting at the takeover, the leader starting on
-//! the follower's pose, the instructed grip. The sponge cell, which has no takeover, is
-//! refused with a message that says so.
+//! (the operator feels the grip settle, then lifts, carries and places it), once during the
+//! reach (the operator re-plans the whole pick) — and finishes the task by teleoperation. Each
+//! takeover is a demonstration of its own: finished, stacked, its clock starting at the
+//! takeover, the leader starting on the follower's pose, the instructed grip. The sponge
+//! cell, which has no takeover, is refused with a message that says so.
 #![allow(missing_docs)]
 
 use std::path::{Path, PathBuf};
@@ -128,10 +128,10 @@ fn the_operator_takes_a_trial_over_and_finishes_it_as_a_demonstration() {
     let brain = ReplayBrain::start(28_000, robot);
     let id = (robot, instruction, seed);
 
-    // With the cup in the grip: the operator lifts, carries and places it.
+    // With the cup in the grip: the operator feels the grip settle, lifts, carries, places.
     let (out, takeovers) = (tmp("takeover-run-grip"), tmp("takeover-grip"));
     let trial = taken_over_trial(&brain, &leader, id, grasped_s + 0.3, &out, &takeovers);
-    let held = check_demonstration(&trial, "lift", &takeovers);
+    let held = check_demonstration(&trial, "close", &takeovers);
     let grip_nm = grasp_torque_nm(&held, &[4]);
     assert!(
         (0.15..0.20).contains(&grip_nm),
