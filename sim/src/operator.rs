@@ -169,6 +169,15 @@ impl Squeeze {
         }
     }
 
+    /// A hand that felt the contact at `since_s`: from then on it squeezes, at the full grip
+    /// once [`SQUEEZE_RAMP_S`] has passed (a takeover's hand on a gripper already closed on
+    /// the object).
+    pub fn felt_since(since_s: f64) -> Self {
+        Self {
+            contact_since_s: Some(since_s),
+        }
+    }
+
     /// The hand lets go: the next squeeze starts by closing again.
     pub fn release(&mut self) {
         self.contact_since_s = None;
@@ -277,13 +286,13 @@ impl Operator {
     /// state (`bilat-edge run --takeover-after`, DAgger-style corrections): it re-plans the
     /// rest of the script around the cup where it is now (`cup_xy_m`) and starts it at sim
     /// time `t_s` from `leader_angle`, where the leader has been brought to the follower's
-    /// pose. With the cup `gripped` it starts at the close — holding the cup where it is,
-    /// squeezing with the intended grip at once, until it feels the grip settle, as after its
-    /// own grasp — then lifts, and it carries and places the *cup* where the script would: the
-    /// hand's targets are shifted by where the cup sits in this grip (the point
-    /// [`GRASP_HEIGHT_M`] above the bottom of the cup centred at `cup_m`, less the grip centre
-    /// of `follower_angle`), which a policy's grasp leaves off the operator's own. Otherwise it
-    /// starts at the reach, the gripper opening on the way.
+    /// pose. With the cup `gripped` it starts at the close — holding the cup where it is (the
+    /// follower's pose), squeezing with the intended grip at once, until it feels the grip
+    /// settle, as after its own grasp — then lifts, and it carries and places the *cup* where
+    /// the script would: the hand's targets from the lift on are shifted by where the cup sits
+    /// in this grip (the point [`GRASP_HEIGHT_M`] above the bottom of the cup centred at
+    /// `cup_m`, less the grip centre of `follower_angle`), which a policy's grasp leaves off the
+    /// operator's own. Otherwise it starts at the reach, the gripper opening on the way.
     #[allow(clippy::too_many_arguments)]
     pub fn take_over(
         intent: GripIntent,
@@ -321,7 +330,9 @@ impl Operator {
         op.phase_start_s = t_s;
         op.from = std::array::from_fn(|j| leader_angle[j]);
         if gripped {
-            op.squeeze.contact_since_s = Some(t_s - SQUEEZE_RAMP_S);
+            // The close holds the cup where it is (the follower's pose), squeezing at once.
+            op.waypoints[op.phase_index].1 = std::array::from_fn(|j| follower_angle[j]);
+            op.squeeze = Squeeze::felt_since(t_s - SQUEEZE_RAMP_S);
         }
         Ok(op)
     }
@@ -374,7 +385,7 @@ impl Operator {
             ),
             (Phase::PreGrasp, cup - 0.075 * radial + jitter(0.004), 0.9),
             (Phase::Approach, cup + 0.002 * radial, 0.9),
-            (Phase::Close, held(cup + 0.002 * radial), 0.6),
+            (Phase::Close, cup + 0.002 * radial, 0.6),
             (
                 Phase::Lift,
                 held(cup + Vector3::new(0.0, 0.0, 0.105) + jitter(0.005)),
@@ -657,10 +668,14 @@ mod tests {
         assert_eq!(op.phase(), Phase::Close);
         assert_eq!(op.phase_start_s, 7.5);
         assert_eq!(op.from, q, "the script starts where the leader is");
+        assert_eq!(
+            op.waypoints[op.phase_index].1, q,
+            "the close holds the cup where it is (here 3 cm up), not back at the table"
+        );
         // Every held target is shifted by where the cup sits in this grip, so the cup goes
         // where the operator's own grasp would take it.
         let offset = grasp_point - grip;
-        for phase in [Phase::Close, Phase::Carry, Phase::Lower, Phase::Release] {
+        for phase in [Phase::Lift, Phase::Carry, Phase::Lower, Phase::Release] {
             let shifted = waypoint_m(&op, phase) + offset;
             let e = (shifted - waypoint_m(&own, phase)).norm();
             assert!(e < 1e-3, "{phase:?}: {e} m off the operator's own target");
