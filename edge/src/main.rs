@@ -178,11 +178,12 @@ enum Command {
         /// Longest trial [s].
         #[arg(long, default_value_t = 20.0)]
         max_duration_s: f64,
-        /// DAgger-style data (cup stacking): at this sim time [s] the simulated operator takes
-        /// each trial over from wherever the policy left it — the follower holds while the
-        /// leader is brought to its pose, then the operator re-plans the rest of the task from
-        /// that state (from the close with the cup in the grip: the grip felt to settle, then
-        /// the lift; else from the reach) and finishes it by teleoperation. That part is
+        /// DAgger-style data: at this sim time [s] the simulated operator takes each trial over
+        /// from wherever the policy left it — the follower holds while the leader is brought to
+        /// its pose, then the operator re-plans the rest of the task from that state (from the
+        /// close with the cup, or the sponge in both hands, in the grip: held where it is, the
+        /// grip felt to settle, then the lift; else from the reach) and finishes it by
+        /// teleoperation. That part is
         /// recorded as a demonstration (takeover-*.mcap in --takeover-out) for `bilat-brain
         /// train --data`; one that does not finish the task goes to failed/ inside it. The
         /// operator reads the instruction, as in `collect`.

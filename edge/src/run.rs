@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
 use bilat_schemas::msg::{EdgeStatus, Header, Time};
 use bilat_schemas::robot::RobotSpec;
+use bilat_sim::bimanual::{BimanualOperator, BimanualParams};
 use bilat_sim::camera::{Camera, Renderer};
 use bilat_sim::cell::{Cell, StageTracker, TeleopOperator};
 use bilat_sim::omx;
@@ -128,13 +129,6 @@ impl RunConfig {
         }
         if let Some(k) = &self.takeover {
             k.validate()?;
-            if self.cell.task != Task::CupStacking {
-                return Err(EdgeError::Config(format!(
-                    "--takeover-after: only the cup-stacking operator can re-plan from a state a \
-                     policy reached; {} has no takeover yet",
-                    self.cell.task.name()
-                )));
-            }
             // The takeover's operator is the simulated human, who reads the instruction.
             self.cell.validate()?;
         }
@@ -351,7 +345,14 @@ pub fn run_trial(
             )
         }
         Task::SpongeTwisting => {
-            trial.run(SpongeTwistingCell::new(seed), SpongeStages::default(), None)
+            let planner = |cell: &SpongeTwistingCell, t_s: f64, leader: &[f64]| {
+                sponge_takeover(cfg, seed, cell, t_s, leader)
+            };
+            trial.run(
+                SpongeTwistingCell::new(seed),
+                SpongeStages::default(),
+                Some(&planner),
+            )
         }
     }
 }
@@ -379,6 +380,33 @@ fn cup_takeover(
         cfg.cell.controller.force_gain,
         t_s,
         &angle,
+        &follower,
+    )?;
+    Ok(Box::new(op))
+}
+
+/// The bimanual operator taking over from the cell's state (see [`crate::takeover`]).
+fn sponge_takeover(
+    cfg: &RunConfig,
+    seed: u64,
+    cell: &SpongeTwistingCell,
+    t_s: f64,
+    leader: &[f64],
+) -> Result<Box<dyn TeleopOperator>, String> {
+    let intent = cfg.cell.task.intent(&cfg.cell.instruction)?;
+    let n = cell.spec().dof();
+    let (mut follower, mut velocity) = (vec![0.0; n], vec![0.0; n]);
+    cell.read_joints(Role::Follower, &mut follower, &mut velocity);
+    let op = BimanualOperator::take_over(
+        intent,
+        cell.sponge_centre_m(),
+        SpongeStages::grips(cell).iter().all(|g| *g),
+        seed,
+        BimanualParams::default(),
+        &cell.nominal_inertia_kg_m2(),
+        cfg.cell.controller.force_gain,
+        t_s,
+        leader,
         &follower,
     )?;
     Ok(Box::new(op))

@@ -16,9 +16,9 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::{GripIntent, OperatorParams, Squeeze};
+use crate::operator::{GripIntent, OperatorParams, SQUEEZE_RAMP_S, Squeeze};
 use crate::physics::min_jerk;
-use crate::sponge::{SpongeLayout, to_base_frame};
+use crate::sponge::{SPONGE_REST_Z_M, SpongeLayout, to_base_frame};
 
 /// Instructions the sponge operator is calibrated with (soft, strong).
 pub const SPONGE_INSTRUCTIONS: [&str; 2] = ["softly twist the sponge", "strongly twist the sponge"];
@@ -137,6 +137,90 @@ impl BimanualOperator {
         inertia: &[f64],
         force_gain: f64,
     ) -> Result<Self, String> {
+        let held = [Vector3::zeros(); 2];
+        Self::plan(intent, layout, held, seed, params, inertia, force_gain)
+    }
+
+    /// The operator taking over a cell that something else (a policy) has driven to some
+    /// state (`bilat-edge run --takeover-after`, DAgger-style corrections): it re-plans the
+    /// rest of the script around the sponge where it is now (`sponge_m`, its centre) and
+    /// starts it at sim time `t_s` from `leader_angle` (both arms, 7 joints each), where the
+    /// leaders have been brought to the followers' pose. With the sponge `gripped` by both
+    /// hands it starts at the close — holding the sponge where it is (the followers' pose),
+    /// both hands squeezing with the intended grip at once, until it feels both grips settle,
+    /// as after its own grasp — then lifts, twists and holds, each hand's targets from the lift
+    /// on shifted by where the sponge sits in its grip (the operator's own grip point on the
+    /// sponge as it lies now, less the grip centre of `follower_angle`). Otherwise it starts at
+    /// the reach, the grippers opening on the way.
+    #[allow(clippy::too_many_arguments)]
+    pub fn take_over(
+        intent: GripIntent,
+        sponge_m: Vector3<f64>,
+        gripped: bool,
+        seed: u64,
+        params: BimanualParams,
+        inertia: &[f64],
+        force_gain: f64,
+        t_s: f64,
+        leader_angle: &[f64],
+        follower_angle: &[f64],
+    ) -> Result<Self, String> {
+        let n = 2 * ARM_JOINTS;
+        if leader_angle.len() < n || follower_angle.len() < n {
+            return Err(format!(
+                "operator: {} leader and {} follower angles given, the two ALPHA-α arms have {n}",
+                leader_angle.len(),
+                follower_angle.len()
+            ));
+        }
+        let arm_q = |angle: &[f64], arm: usize| -> [f64; REVOLUTE_JOINTS] {
+            std::array::from_fn(|j| angle[arm * ARM_JOINTS + j])
+        };
+        let layout = SpongeLayout {
+            centre_m: [sponge_m.x, sponge_m.y],
+        };
+        let held = if gripped {
+            let lifted = Vector3::new(0.0, 0.0, sponge_m.z - SPONGE_REST_Z_M);
+            [0, 1].map(|arm| {
+                let own = to_base_frame(arm, &(layout.grip_point_m(arm) + lifted));
+                own - alpha::grip_centre_m(&arm_q(follower_angle, arm))
+            })
+        } else {
+            [Vector3::zeros(); 2]
+        };
+        let mut op = Self::plan(intent, &layout, held, seed, params, inertia, force_gain)?;
+        let first = if gripped {
+            SpongePhase::Close
+        } else {
+            SpongePhase::Reach
+        };
+        op.phase_index = op
+            .waypoints
+            .iter()
+            .position(|w| w.0 == first)
+            .ok_or_else(|| format!("operator: the script has no {} phase", first.name()))?;
+        op.phase_start_s = t_s;
+        op.from = [0, 1].map(|arm| arm_q(leader_angle, arm));
+        if gripped {
+            // The close holds the sponge where it is, both hands squeezing at once.
+            op.waypoints[op.phase_index].1 = [0, 1].map(|arm| arm_q(follower_angle, arm));
+            op.squeeze = [Squeeze::felt_since(t_s - SQUEEZE_RAMP_S); 2];
+        }
+        Ok(op)
+    }
+
+    /// The script for a layout, each hand's targets from the lift on shifted by `held` (where
+    /// the sponge sits in that hand's grip, in its arm's base frame; zero for the operator's
+    /// own grasp).
+    fn plan(
+        intent: GripIntent,
+        layout: &SpongeLayout,
+        held: [Vector3<f64>; 2],
+        seed: u64,
+        params: BimanualParams,
+        inertia: &[f64],
+        force_gain: f64,
+    ) -> Result<Self, String> {
         if inertia.len() < ARM_JOINTS {
             return Err(format!(
                 "operator: {} nominal inertias given, an ALPHA-α arm has {ARM_JOINTS} joints",
@@ -210,7 +294,7 @@ impl BimanualOperator {
                 let grip = to_base_frame(arm, &layout.grip_point_m(arm));
                 let mut p = grip + offsets[arm];
                 if phase >= SpongePhase::Lift {
-                    p += Vector3::new(0.0, 0.0, lift_jitter.z);
+                    p += Vector3::new(0.0, 0.0, lift_jitter.z) - held[arm];
                 }
                 q[arm] = alpha::inverse_kinematics_within_limits(
                     &p,
@@ -440,5 +524,166 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    /// Both arms' grip-centre targets of a phase, in their base frames.
+    fn waypoint_m(op: &BimanualOperator, phase: SpongePhase) -> [Vector3<f64>; 2] {
+        let w = op.waypoints.iter().find(|w| w.0 == phase).expect("phase");
+        w.1.map(|q| alpha::grip_centre_m(&q))
+    }
+
+    fn take_over(gripped: bool, sponge_m: Vector3<f64>, follower: &[f64]) -> BimanualOperator {
+        BimanualOperator::take_over(
+            GripIntent::Strong,
+            sponge_m,
+            gripped,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
+            8.0,
+            follower,
+            follower,
+        )
+        .expect("plan")
+    }
+
+    /// Both arms' angles with each grip centre at `grip[arm]` (world), grippers at `gripper`.
+    fn pose(grip: [Vector3<f64>; 2], gripper: f64) -> Vec<f64> {
+        let mut q = vec![0.0; 2 * ARM_JOINTS];
+        for arm in 0..2 {
+            let p = to_base_frame(arm, &grip[arm]);
+            let (a, _) = alpha::inverse_kinematics_within_limits(&p, 0.0, 0.0).expect("reachable");
+            q[arm * ARM_JOINTS..arm * ARM_JOINTS + REVOLUTE_JOINTS].copy_from_slice(&a);
+            q[arm * ARM_JOINTS + 6] = gripper;
+        }
+        q
+    }
+
+    #[test]
+    fn a_takeover_with_the_sponge_gripped_closes_where_it_is_then_lifts_and_twists_it() {
+        let layout = SpongeLayout::from_seed(4);
+        let own = BimanualOperator::new(
+            GripIntent::Strong,
+            &layout,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
+        )
+        .expect("plan");
+        // A policy's grasp of a sponge it lifted 4 cm: the left hand 1 cm nearer the middle
+        // and 5 mm low, the right one on the operator's own grip point.
+        let lifted = Vector3::new(0.0, 0.0, 0.04);
+        let sponge_m =
+            Vector3::new(layout.centre_m[0], layout.centre_m[1], SPONGE_REST_Z_M) + lifted;
+        let own_grip = [0, 1].map(|arm| layout.grip_point_m(arm) + lifted);
+        let grip = [own_grip[0] + Vector3::new(0.01, 0.0, -0.005), own_grip[1]];
+        let follower = pose(grip, 3.3);
+        let op = take_over(true, sponge_m, &follower);
+        assert_eq!(op.phase(), SpongePhase::Close);
+        assert_eq!(op.phase_start_s, 8.0);
+        let held = |arm: usize| -> [f64; REVOLUTE_JOINTS] {
+            std::array::from_fn(|j| follower[arm * ARM_JOINTS + j])
+        };
+        assert_eq!(
+            op.from,
+            [held(0), held(1)],
+            "the script starts where the leaders are"
+        );
+        assert_eq!(
+            op.waypoints[op.phase_index].1,
+            [held(0), held(1)],
+            "the close holds the sponge where it is, not back on the table"
+        );
+        // Each hand's targets from the lift on are shifted by where the sponge sits in its
+        // grip, so the sponge goes where the operator's own grasp would take it.
+        for phase in [SpongePhase::Lift, SpongePhase::Twist, SpongePhase::Hold] {
+            let (mine, theirs) = (waypoint_m(&op, phase), waypoint_m(&own, phase));
+            for arm in 0..2 {
+                let offset = to_base_frame(arm, &own_grip[arm]) - to_base_frame(arm, &grip[arm]);
+                let e = (mine[arm] + offset - theirs[arm]).norm();
+                assert!(
+                    e < 1e-3,
+                    "{phase:?} arm {arm}: {e} m off the operator's own target"
+                );
+            }
+        }
+        // Both hands squeeze at once (no ramp from zero while the sponge hangs in the grips).
+        let mut op = op;
+        let (velocity, mut tau) = (vec![0.0; 2 * ARM_JOINTS], vec![0.0; 2 * ARM_JOINTS]);
+        op.hand_torques(8.0, &follower, &velocity, 0.001, &mut tau);
+        for (arm, grip_nm) in op.grip_targets_nm().into_iter().enumerate() {
+            let t = tau[arm * ARM_JOINTS + 6];
+            assert!(
+                (t - grip_nm).abs() < 0.05 * grip_nm,
+                "arm {arm}: {t} N·m against {grip_nm}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_takeover_with_the_sponge_not_gripped_reaches_for_it_where_it_lies() {
+        let layout = SpongeLayout::from_seed(4);
+        let sponge_m = Vector3::new(
+            layout.centre_m[0] + 0.02,
+            layout.centre_m[1] - 0.01,
+            SPONGE_REST_Z_M,
+        );
+        let moved = SpongeLayout {
+            centre_m: [sponge_m.x, sponge_m.y],
+        };
+        let grip = [0, 1].map(|arm| layout.grip_point_m(arm) + Vector3::new(0.0, 0.0, 0.05));
+        let follower = pose(grip, 2.0);
+        let op = take_over(false, sponge_m, &follower);
+        assert_eq!(op.phase(), SpongePhase::Reach);
+        let theirs = BimanualOperator::new(
+            GripIntent::Strong,
+            &moved,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
+        )
+        .expect("plan");
+        for phase in [SpongePhase::Approach, SpongePhase::Lift] {
+            let (mine, theirs) = (waypoint_m(&op, phase), waypoint_m(&theirs, phase));
+            for arm in 0..2 {
+                let e = (mine[arm] - theirs[arm]).norm();
+                assert!(
+                    e < 1e-9,
+                    "{phase:?} arm {arm}: {e} m off the re-centred plan"
+                );
+            }
+        }
+        let e = BimanualOperator::take_over(
+            GripIntent::Soft,
+            sponge_m,
+            false,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
+            8.0,
+            &follower[..7],
+            &follower,
+        )
+        .expect_err("one arm's angles");
+        assert!(e.contains("14"), "{e}");
+        let far = Vector3::new(0.0, 0.6, SPONGE_REST_Z_M);
+        let e = BimanualOperator::take_over(
+            GripIntent::Soft,
+            far,
+            false,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
+            8.0,
+            &follower,
+            &follower,
+        )
+        .expect_err("out of reach");
+        assert!(e.contains("out of reach"), "{e}");
     }
 }

@@ -4,8 +4,8 @@
 //! (the operator feels the grip settle, then lifts, carries and places it), once during the
 //! reach (the operator re-plans the whole pick) — and finishes the task by teleoperation. Each
 //! takeover is a demonstration of its own: finished, stacked, its clock starting at the
-//! takeover, the leader starting on the follower's pose, the instructed grip. The sponge
-//! cell, which has no takeover, is refused with a message that says so.
+//! takeover, the leader starting on the follower's pose, the instructed grip. The same on the
+//! bimanual sponge cell, taken over with the sponge in both grips, on the table and lifted.
 #![allow(missing_docs)]
 
 use std::path::{Path, PathBuf};
@@ -19,17 +19,18 @@ mod common;
 use common::replay::{ReplayBrain, demonstration, grasp_torque_nm, topic};
 use common::{bin, text, tmp};
 
-/// One lockstep trial served by `brain`, taken over at `after_s`; its `--json` outcome.
+/// One lockstep trial of `task` served by `brain`, taken over at `after_s`; its `--json`
+/// outcome.
 fn taken_over_trial(
     brain: &ReplayBrain,
     leader: &[JointState],
-    (robot, instruction, seed): (&str, &str, &str),
+    (task, robot, instruction, seed): (&str, &str, &str, &str),
     after_s: f64,
     out: &Path,
     takeovers: &Path,
 ) -> serde_json::Value {
     let child = Command::new(bin("bilat-edge"))
-        .args(["run", "--lockstep", "--json"])
+        .args(["run", "--lockstep", "--json", "--task", task])
         .args(["--instruction", instruction, "--robot-id", robot])
         .args(["--seed", seed, "--trials", "1", "--wait-brain-s", "20"])
         .args(["--takeover-after", &after_s.to_string()])
@@ -41,7 +42,7 @@ fn taken_over_trial(
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn bilat-edge run --takeover-after");
-    brain.serve(leader, instruction, Duration::from_mins(2));
+    brain.serve(leader, instruction, Duration::from_mins(6));
     let output = child.wait_with_output().expect("edge exits");
     let log = text(&output);
     assert!(output.status.success(), "{log}");
@@ -126,7 +127,7 @@ fn the_operator_takes_a_trial_over_and_finishes_it_as_a_demonstration() {
     assert!(grasped_s > 2.0, "grasp at {grasped_s} s");
 
     let brain = ReplayBrain::start(28_000, robot);
-    let id = (robot, instruction, seed);
+    let id = ("cup-stacking", robot, instruction, seed);
 
     // With the cup in the grip: the operator feels the grip settle, lifts, carries, places.
     let (out, takeovers) = (tmp("takeover-run-grip"), tmp("takeover-grip"));
@@ -153,20 +154,31 @@ fn the_operator_takes_a_trial_over_and_finishes_it_as_a_demonstration() {
 }
 
 #[test]
-fn the_sponge_cell_has_no_takeover_and_says_so() {
-    let out = tmp("takeover-sponge");
-    let output = Command::new(bin("bilat-edge"))
-        .args(["run", "--task", "sponge-twisting"])
-        .args(["--instruction", "softly twist the sponge"])
-        .args(["--takeover-after", "5", "--wait-brain-s", "0", "--out"])
-        .arg(&*out)
-        .output()
-        .expect("bilat-edge run");
-    let log = text(&output);
-    assert_eq!(output.status.code(), Some(1), "{log}");
+fn the_operator_takes_a_sponge_trial_over_with_both_hands_and_twists_it() {
+    let robot = "takeover-sponge-1";
+    let (instruction, seed) = ("softly twist the sponge", "1");
+    let demo_dir = tmp("takeover-sponge-demo");
+    let (demo, leader) = demonstration("sponge-twisting", instruction, 1, &demo_dir);
+    let meta: Vec<EpisodeMeta> = topic(&demo, "/episode/meta");
+    let m = meta.last().expect("meta");
+    let (grabbed_s, lifted_s) = (m.grasp_start_s, m.stage_time_s[1]);
+    assert!(grabbed_s > 2.0 && lifted_s > grabbed_s, "{m:?}");
+
+    // With the sponge in both grips: the operator feels them settle, lifts, twists, holds.
+    let brain = ReplayBrain::start(28_100, robot);
+    let id = ("sponge-twisting", robot, instruction, seed);
+    let (out, takeovers) = (tmp("takeover-sponge-run"), tmp("takeover-sponge"));
+    let trial = taken_over_trial(&brain, &leader, id, grabbed_s + 0.3, &out, &takeovers);
+    let held = check_demonstration(&trial, "close", &takeovers);
+    let grip_nm = grasp_torque_nm(&held, &[6, 13]);
     assert!(
-        log.contains("--takeover-after") && log.contains("cup-stacking"),
-        "{log}"
+        (0.04..0.09).contains(&grip_nm),
+        "the soft operator's grips: {grip_nm} N·m"
     );
-    assert!(!log.contains("panicked"), "{log}");
+
+    // With the sponge lifted but not twisted (where the trained policies stop): the operator
+    // holds it up there while the grips settle, then twists it.
+    let (out, takeovers) = (tmp("takeover-sponge-run-up"), tmp("takeover-sponge-up"));
+    let trial = taken_over_trial(&brain, &leader, id, lifted_s + 0.2, &out, &takeovers);
+    check_demonstration(&trial, "close", &takeovers);
 }
