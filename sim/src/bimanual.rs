@@ -532,7 +532,13 @@ mod tests {
         w.1.map(|q| alpha::grip_centre_m(&q))
     }
 
-    fn take_over(gripped: bool, sponge_m: Vector3<f64>, follower: &[f64]) -> BimanualOperator {
+    /// The strong operator of seed 4 taking over at 8 s, the leaders on `leader`.
+    fn try_take_over(
+        gripped: bool,
+        sponge_m: Vector3<f64>,
+        leader: &[f64],
+        follower: &[f64],
+    ) -> Result<BimanualOperator, String> {
         BimanualOperator::take_over(
             GripIntent::Strong,
             sponge_m,
@@ -542,8 +548,24 @@ mod tests {
             &alpha::NOMINAL_INERTIA_KG_M2,
             1.0,
             8.0,
+            leader,
             follower,
-            follower,
+        )
+    }
+
+    fn take_over(gripped: bool, sponge_m: Vector3<f64>, follower: &[f64]) -> BimanualOperator {
+        try_take_over(gripped, sponge_m, follower, follower).expect("plan")
+    }
+
+    /// The strong operator's own script of seed 4 for `layout`.
+    fn own_plan(layout: &SpongeLayout) -> BimanualOperator {
+        BimanualOperator::new(
+            GripIntent::Strong,
+            layout,
+            4,
+            BimanualParams::default(),
+            &alpha::NOMINAL_INERTIA_KG_M2,
+            1.0,
         )
         .expect("plan")
     }
@@ -563,15 +585,7 @@ mod tests {
     #[test]
     fn a_takeover_with_the_sponge_gripped_closes_where_it_is_then_lifts_and_twists_it() {
         let layout = SpongeLayout::from_seed(4);
-        let own = BimanualOperator::new(
-            GripIntent::Strong,
-            &layout,
-            4,
-            BimanualParams::default(),
-            &alpha::NOMINAL_INERTIA_KG_M2,
-            1.0,
-        )
-        .expect("plan");
+        let own = own_plan(&layout);
         // A policy's grasp of a sponge it lifted 4 cm: the left hand 1 cm nearer the middle
         // and 5 mm low, the right one on the operator's own grip point.
         let lifted = Vector3::new(0.0, 0.0, 0.04);
@@ -637,15 +651,7 @@ mod tests {
         let follower = pose(grip, 2.0);
         let op = take_over(false, sponge_m, &follower);
         assert_eq!(op.phase(), SpongePhase::Reach);
-        let theirs = BimanualOperator::new(
-            GripIntent::Strong,
-            &moved,
-            4,
-            BimanualParams::default(),
-            &alpha::NOMINAL_INERTIA_KG_M2,
-            1.0,
-        )
-        .expect("plan");
+        let theirs = own_plan(&moved);
         for phase in [SpongePhase::Approach, SpongePhase::Lift] {
             let (mine, theirs) = (waypoint_m(&op, phase), waypoint_m(&theirs, phase));
             for arm in 0..2 {
@@ -656,34 +662,11 @@ mod tests {
                 );
             }
         }
-        let e = BimanualOperator::take_over(
-            GripIntent::Soft,
-            sponge_m,
-            false,
-            4,
-            BimanualParams::default(),
-            &alpha::NOMINAL_INERTIA_KG_M2,
-            1.0,
-            8.0,
-            &follower[..7],
-            &follower,
-        )
-        .expect_err("one arm's angles");
+        let e = try_take_over(false, sponge_m, &follower[..7], &follower)
+            .expect_err("one arm's angles");
         assert!(e.contains("14"), "{e}");
         let far = Vector3::new(0.0, 0.6, SPONGE_REST_Z_M);
-        let e = BimanualOperator::take_over(
-            GripIntent::Soft,
-            far,
-            false,
-            4,
-            BimanualParams::default(),
-            &alpha::NOMINAL_INERTIA_KG_M2,
-            1.0,
-            8.0,
-            &follower,
-            &follower,
-        )
-        .expect_err("out of reach");
+        let e = try_take_over(false, far, &follower, &follower).expect_err("out of reach");
         assert!(e.contains("out of reach"), "{e}");
     }
 }
