@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::alpha::{self, ARM_JOINTS, REVOLUTE_JOINTS};
 use crate::cell::TeleopOperator;
-use crate::operator::{GripIntent, OperatorParams, SQUEEZE_RAMP_S, Squeeze};
+use crate::operator::{GripIntent, OperatorParams, SQUEEZE_RAMP_S, Squeeze, phase_position};
 use crate::physics::min_jerk;
 use crate::sponge::{SPONGE_REST_Z_M, SpongeLayout, to_base_frame};
 
@@ -194,11 +194,7 @@ impl BimanualOperator {
         } else {
             SpongePhase::Reach
         };
-        op.phase_index = op
-            .waypoints
-            .iter()
-            .position(|w| w.0 == first)
-            .ok_or_else(|| format!("operator: the script has no {} phase", first.name()))?;
+        op.phase_index = phase_position(&op.waypoints, first, first.name())?;
         op.phase_start_s = t_s;
         op.from = [0, 1].map(|arm| arm_q(leader_angle, arm));
         if gripped {

@@ -184,6 +184,19 @@ impl Squeeze {
     }
 }
 
+/// Where phase `phase` (called `name`) stands in a script of (phase, target, duration)
+/// waypoints: a takeover starts the script there.
+pub(crate) fn phase_position<P: PartialEq, Q>(
+    waypoints: &[(P, Q, f64)],
+    phase: P,
+    name: &str,
+) -> Result<usize, String> {
+    waypoints
+        .iter()
+        .position(|w| w.0 == phase)
+        .ok_or_else(|| format!("operator: the script has no {name} phase"))
+}
+
 /// Script phases, in order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Phase {
@@ -322,11 +335,7 @@ impl Operator {
         // holds until it feels the grip settle, then lifts. Lifting at once taught a policy to
         // lift from the grasp pose before its fingers had closed (session 28).
         let first = if gripped { Phase::Close } else { Phase::Reach };
-        op.phase_index = op
-            .waypoints
-            .iter()
-            .position(|w| w.0 == first)
-            .ok_or_else(|| format!("operator: the script has no {} phase", first.name()))?;
+        op.phase_index = phase_position(&op.waypoints, first, first.name())?;
         op.phase_start_s = t_s;
         op.from = std::array::from_fn(|j| leader_angle[j]);
         if gripped {
