@@ -186,7 +186,7 @@ impl Squeeze {
 
 /// Where phase `phase` (called `name`) stands in a script of (phase, target, duration)
 /// waypoints: a takeover starts the script there.
-pub(crate) fn phase_position<P: PartialEq, Q>(
+pub(crate) fn phase_position<P: PartialEq + Copy, Q>(
     waypoints: &[(P, Q, f64)],
     phase: P,
     name: &str,
