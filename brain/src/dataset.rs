@@ -30,7 +30,7 @@ use std::sync::Arc;
 use bilat_schemas::cdr::decode;
 use bilat_schemas::episode::read_messages;
 use bilat_schemas::keys::Stream;
-use bilat_schemas::msg::{EpisodeMeta, Image, JointState, StringMsg};
+use bilat_schemas::msg::{EpisodeMeta, Image, JointState, MODE_TAKEOVER, StringMsg};
 use bilat_schemas::robot::RobotSpec;
 use serde::{Deserialize, Serialize};
 
@@ -243,6 +243,8 @@ pub struct Episode {
     pub instruction: String,
     /// The recorded robot spec.
     pub spec: RobotSpec,
+    /// How it was driven ([`EpisodeMeta::mode`]): a demonstration is `teleop` or `takeover`.
+    pub mode: String,
     /// Camera names in order.
     pub cameras: Vec<String>,
     /// Frame width [px].
@@ -406,6 +408,7 @@ pub fn load_episode(path: &Path) -> Result<Episode, BrainError> {
         path: path.to_owned(),
         instruction: instruction.unwrap_or(meta.instruction),
         spec,
+        mode: meta.mode,
         cameras: meta.camera_names,
         width,
         height,
@@ -787,14 +790,18 @@ impl Dataset {
     /// between its first and last step (any gripper of the spec). These are the moments a
     /// grip starts or ends — where, in a force task, the instruction decides what happens next
     /// while the observed follower state does not yet show it. A few per cent of the data.
-    pub fn grip_transitions(&self, val: bool, threshold_nm: f32) -> Vec<usize> {
+    /// Takeover episodes ([`MODE_TAKEOVER`]) count only with `takeovers`: each begins with the
+    /// operator closing on what the policy left, so their transitions are a larger share of
+    /// their length than a whole demonstration's, and oversampled they outweigh it.
+    pub fn grip_transitions(&self, val: bool, threshold_nm: f32, takeovers: bool) -> Vec<usize> {
         let dof = self.spec.dof();
         let grippers = self.spec.gripper_indices();
         self.chunks_where(val, |e, a, b| {
-            grippers.iter().any(|&g| {
-                let j = 2 * dof + g;
-                (e.leader[b + j] - e.leader[a + j]).abs() > threshold_nm
-            })
+            (takeovers || e.mode != MODE_TAKEOVER)
+                && grippers.iter().any(|&g| {
+                    let j = 2 * dof + g;
+                    (e.leader[b + j] - e.leader[a + j]).abs() > threshold_nm
+                })
         })
     }
 
@@ -1358,6 +1365,43 @@ pub(crate) mod tests {
         let all: Vec<usize> = (0..5).chain(18..29).collect();
         assert_eq!(ds.motion_onsets(false, 1.0, 0.02), all);
         assert!(ds.motion_onsets(false, 0.05, 1.0).is_empty());
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// Grip transitions are the samples whose chunk changes a gripper's torque; those of a
+    /// takeover episode count only when asked for.
+    #[test]
+    fn grip_transitions_leave_takeovers_out_unless_asked() {
+        let d = dir("transitions");
+        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
+        write_episode(&d.join("b.mcap"), "softly grasp the cup", 300, 1.0, true);
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            ..DatasetConfig::default()
+        };
+        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        assert_eq!(ds.train.len(), 2, "one sequence per episode without DABI");
+        let dof = ds.spec.dof();
+        let sd = ds.state_dim();
+        let g = ds.spec.gripper_indices()[0];
+        for e in &mut ds.episodes {
+            let e = Arc::get_mut(e).expect("sole owner");
+            assert_eq!(e.mode, "teleop", "the recorded mode is read");
+            // The grip tightens by 0.1 N·m over ticks 100–110, nothing else changes.
+            for k in 0..e.ticks() {
+                e.leader[k * sd + 2 * dof + g] = 0.01 * (k.clamp(100, 110) - 100) as f32;
+            }
+        }
+        // Frame t's chunk runs from tick 10 t to tick 10 (t + 3): frames 8–10 span the ramp.
+        let per_episode: Vec<usize> = (8..11).collect();
+        let second: Vec<usize> = per_episode.iter().map(|i| i + 30).collect();
+        let both: Vec<usize> = per_episode.iter().chain(&second).copied().collect();
+        assert_eq!(ds.grip_transitions(false, 0.01, false), both);
+        Arc::get_mut(&mut ds.episodes[1]).expect("sole owner").mode = MODE_TAKEOVER.into();
+        assert_eq!(ds.grip_transitions(false, 0.01, false), per_episode);
+        assert_eq!(ds.grip_transitions(false, 0.01, true), both);
         std::fs::remove_dir_all(&d).ok();
     }
 

@@ -138,6 +138,12 @@ enum Command {
         /// ends: the moments the instruction decides); the rest is drawn uniformly. 0 = uniform.
         #[arg(long, default_value_t = 0.5)]
         transition_fraction: f64,
+        /// Oversample the grip transitions of takeover episodes (`bilat-edge run
+        /// --takeover-after`) too; by default only the teleoperated demonstrations' are, and
+        /// the takeovers are drawn uniformly with the rest (each one starts at a grip, so
+        /// oversampled they outweigh the demonstrations).
+        #[arg(long)]
+        oversample_takeovers: bool,
         /// Share of each batch drawn from motion onsets (the arm at rest, the demonstration
         /// about to move it: the ends of pauses, which a policy otherwise never leaves), on
         /// top of the grip transitions. 0 = none
@@ -466,6 +472,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             backbone_weights,
             beta,
             transition_fraction,
+            oversample_takeovers,
             onset_fraction,
             batch,
             lr,
@@ -608,6 +615,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     resume,
                     backbone_weights: backbone_weights.clone(),
                     transition_fraction,
+                    oversample_takeovers,
                     onset_fraction,
                     velocity_noise,
                     torque_noise,

@@ -49,6 +49,13 @@ pub struct TrainConfig {
     /// (0.0126 / 0.0126 N·m), at 0.5 it separated (0.0134 / 0.0349), with end-of-chunk angle
     /// errors 0.009–0.033 rad instead of 0.013–0.040.
     pub transition_fraction: f64,
+    /// Draw the grip transitions of takeover episodes ([`bilat_schemas::msg::MODE_TAKEOVER`])
+    /// too. Default false: they are sampled uniformly with the rest. A takeover starts where
+    /// the operator closes on what the policy left, so transitions are a larger share of it
+    /// than of a whole demonstration; oversampled with the rest, 19 takeovers gave 22 k of
+    /// a training's 57 k samples beside 20 demonstrations (session 29), and the policy closed
+    /// the gripper in the air.
+    pub oversample_takeovers: bool,
     /// Share of each batch drawn from the motion onsets ([`Dataset::motion_onsets`]: the
     /// follower arm at rest, the chunk moving it by more than [`ONSET_MOVE_RAD`]), on top of
     /// the grip transitions; 0 = none. The end of a pause is otherwise a few samples among
@@ -109,6 +116,7 @@ impl Default for TrainConfig {
             resume: false,
             backbone_weights: None,
             transition_fraction: 0.5,
+            oversample_takeovers: false,
             onset_fraction: 0.0,
             velocity_noise: 0.0,
             torque_noise: 0.0,
@@ -563,7 +571,7 @@ pub fn train(
     order.shuffle(&mut rng);
     let mut cursor = 0;
     let mut transitions = if cfg.transition_fraction > 0.0 {
-        ds.grip_transitions(false, TRANSITION_THRESHOLD_NM)
+        ds.grip_transitions(false, TRANSITION_THRESHOLD_NM, cfg.oversample_takeovers)
     } else {
         Vec::new()
     };
@@ -697,7 +705,7 @@ pub fn instruction_sensitivity(
     let chunk = ds.config.chunk;
     // Onsets: transitions where the grip tightens (not releases).
     let onset: Vec<usize> = ds
-        .grip_transitions(val, TRANSITION_THRESHOLD_NM)
+        .grip_transitions(val, TRANSITION_THRESHOLD_NM, true)
         .into_iter()
         .filter(|&i| {
             let s = ds.sample(val, i);

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use bilat_schemas::SCHEMA_VERSION;
 use bilat_schemas::keys::RobotId;
-use bilat_schemas::msg::EpisodeMeta;
+use bilat_schemas::msg::{EpisodeMeta, MODE_TELEOP};
 use bilat_schemas::robot::{JointKind, RobotSpec};
 use bilat_sim::bimanual::{BimanualOperator, BimanualParams};
 use bilat_sim::camera::{Camera, Renderer, cup_cell_cameras};
@@ -371,7 +371,7 @@ where
     let tap = recorder.tap();
     let wall = Instant::now();
 
-    let mut meta = begin_episode(&tap, cfg, &spec, &cameras, "teleop", seed)?;
+    let mut meta = begin_episode(&tap, cfg, &spec, &cameras, MODE_TELEOP, seed)?;
 
     let ticks_per_frame = (1.0 / (cfg.camera_rate_hz * cfg.controller.period_s)).round() as u64;
     let max_ticks = (cfg.max_duration_s / STEP_S) as u64;

@@ -20,7 +20,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use bilat_schemas::keys::{ANY_BRAIN_LIVELINESS, RobotId, Stream};
-use bilat_schemas::msg::{EdgeStatus, Header, Time};
+use bilat_schemas::msg::{EdgeStatus, Header, MODE_AUTONOMOUS, Time};
 use bilat_schemas::robot::RobotSpec;
 use bilat_sim::bimanual::{BimanualOperator, BimanualParams};
 use bilat_sim::camera::{Camera, Renderer};
@@ -491,7 +491,7 @@ impl Trial<'_> {
                 .map_err(|e| EdgeError::Zenoh(format!("subscribing to {key}: {e}")))?
         };
 
-        let mut meta = begin_episode(&tap, cell_cfg, &spec, &cameras, "autonomous", seed)?;
+        let mut meta = begin_episode(&tap, cell_cfg, &spec, &cameras, MODE_AUTONOMOUS, seed)?;
 
         let mut lp = Loop {
             blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),

@@ -20,6 +20,7 @@
 
 use std::path::{Path, PathBuf};
 
+use bilat_schemas::msg::MODE_TAKEOVER;
 use bilat_sim::cell::{StageTracker, TeleopOperator};
 use bilat_sim::world::STEP_S;
 
@@ -224,7 +225,7 @@ impl<S> Teleop<S> {
             None,
         )?;
         let tap = recorder.tap();
-        let meta = begin_episode(&tap, cell, spec, cameras, "takeover", seed)?;
+        let meta = begin_episode(&tap, cell, spec, cameras, MODE_TAKEOVER, seed)?;
         let at_s = tick as f64 * STEP_S;
         let phase = operator.phase_name();
         Ok(Self {

@@ -213,6 +213,14 @@ impl From<&str> for StringMsg {
     }
 }
 
+/// [`EpisodeMeta::mode`] of a teleoperated demonstration (`bilat-edge collect`).
+pub const MODE_TELEOP: &str = "teleop";
+/// [`EpisodeMeta::mode`] of a policy's trial (`bilat-edge run`).
+pub const MODE_AUTONOMOUS: &str = "autonomous";
+/// [`EpisodeMeta::mode`] of a demonstration the operator finished from a state a policy
+/// reached (`bilat-edge run --takeover-after`).
+pub const MODE_TAKEOVER: &str = "takeover";
+
 /// `bilat_msgs/msg/EpisodeMeta`: what an episode was and how it ended. See
 /// `schemas/msg/bilat_msgs/EpisodeMeta.msg` for each field's meaning and unit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -227,7 +235,7 @@ pub struct EpisodeMeta {
     pub robot_id: String,
     /// Natural-language instruction.
     pub instruction: String,
-    /// "teleop" or "autonomous".
+    /// How the episode was driven: [`MODE_TELEOP`], [`MODE_AUTONOMOUS`] or [`MODE_TAKEOVER`].
     pub mode: String,
     /// Simulation and operator seed.
     pub seed: u64,

@@ -12,8 +12,9 @@ string robot_model
 string robot_id
 # Natural-language instruction of the episode, e.g. "softly grasp the cup".
 string instruction
-# How the leader references were produced: "teleop" (human or simulated operator) or
-# "autonomous" (policy action chunks).
+# How the leader references were produced: "teleop" (human or simulated operator),
+# "autonomous" (policy action chunks) or "takeover" (the operator finishing from a state a
+# policy reached).
 string mode
 # Seed of the simulation and of the simulated operator.
 uint64 seed
