@@ -96,6 +96,35 @@ impl SpongePhase {
     }
 }
 
+/// Hands this close to their grip point (across the approach, and along it) count as there
+/// for a takeover [m].
+const AT_GRIP_M: f64 = 0.015;
+/// How far behind the grip point the approach corridor reaches (the pre-grasp is 0.10 m
+/// behind) [m].
+const CORRIDOR_M: f64 = 0.12;
+/// A gripper closed further than this cannot close on the sponge's 59 mm any more: its
+/// fingers are narrower than the sponge [rad] (100 mm open at 1.0 rad, 20 mm/rad).
+const STRADDLE_MAX_RAD: f64 = 2.5;
+
+/// Where an operator taking over goes on from when the sponge is not in both grips: `offset`
+/// is each hand's grip centre less its grip point (the approach's end; arm base frame, +x
+/// towards the sponge), `gripper` each gripper's angle. Both hands at their grip points with
+/// the fingers open enough to straddle the sponge: [`SpongePhase::Close`]; both in the
+/// corridor behind the ends (within [`AT_GRIP_M`] of the approach line, at most
+/// [`CORRIDOR_M`] behind): [`SpongePhase::Approach`]; else [`SpongePhase::Reach`].
+fn ungripped_start(offset: [Vector3<f64>; 2], gripper: [f64; 2]) -> SpongePhase {
+    let across = |d: &Vector3<f64>| d.y.abs() < AT_GRIP_M && d.z.abs() < AT_GRIP_M;
+    let in_corridor = |d: &Vector3<f64>| across(d) && d.x > -CORRIDOR_M && d.x < AT_GRIP_M;
+    let at_grip = |d: &Vector3<f64>| across(d) && d.x.abs() < AT_GRIP_M;
+    if offset.iter().all(at_grip) && gripper.iter().all(|g| *g < STRADDLE_MAX_RAD) {
+        SpongePhase::Close
+    } else if offset.iter().all(in_corridor) {
+        SpongePhase::Approach
+    } else {
+        SpongePhase::Reach
+    }
+}
+
 /// The bimanual simulated operator.
 #[derive(Debug, Clone)]
 pub struct BimanualOperator {
@@ -150,8 +179,13 @@ impl BimanualOperator {
     /// both hands squeezing with the intended grip at once, until it feels both grips settle,
     /// as after its own grasp — then lifts, twists and holds, each hand's targets from the lift
     /// on shifted by where the sponge sits in its grip (the operator's own grip point on the
-    /// sponge as it lies now, less the grip centre of `follower_angle`). Otherwise it starts at
-    /// the reach, the grippers opening on the way.
+    /// sponge as it lies now, less the grip centre of `follower_angle`). Otherwise it goes on
+    /// from where the hands are ([`ungripped_start`]): both hands at the grip points with the
+    /// fingers still open, from the close; both in the corridor behind the ends, from the
+    /// approach (the fingers opening on the way); anywhere else from the reach. An operator
+    /// whose hands are already around the sponge closes them — it does not back off and come
+    /// again (session 30: backing off from there taught the policy to stall where the
+    /// demonstrations close).
     #[allow(clippy::too_many_arguments)]
     pub fn take_over(
         intent: GripIntent,
@@ -192,7 +226,15 @@ impl BimanualOperator {
         let first = if gripped {
             SpongePhase::Close
         } else {
-            SpongePhase::Reach
+            let grasp = phase_position(&op.waypoints, SpongePhase::Approach, "approach")?;
+            let grasp_q = op.waypoints[grasp].1;
+            ungripped_start(
+                [0, 1].map(|arm| {
+                    alpha::grip_centre_m(&arm_q(follower_angle, arm))
+                        - alpha::grip_centre_m(&grasp_q[arm])
+                }),
+                [0, 1].map(|arm| follower_angle[arm * ARM_JOINTS + 6]),
+            )
         };
         op.phase_index = phase_position(&op.waypoints, first, first.name())?;
         op.phase_start_s = t_s;
@@ -658,6 +700,35 @@ mod tests {
                 );
             }
         }
+        // Hands already around the ends: the operator goes on from there.
+        let at = [0, 1].map(|arm| moved.grip_point_m(arm));
+        assert_eq!(
+            take_over(false, sponge_m, &pose(at, 2.0)).phase(),
+            SpongePhase::Close,
+            "at the grip points with the fingers open"
+        );
+        assert_eq!(
+            take_over(false, sponge_m, &pose(at, 4.5)).phase(),
+            SpongePhase::Approach,
+            "at the grip points, the fingers closed on nothing: open on the approach"
+        );
+        // 6 cm behind each end (the arms face each other along x, the left one from −x).
+        let behind = [at[0] - 0.06 * Vector3::x(), at[1] + 0.06 * Vector3::x()];
+        for arm in 0..2 {
+            let d = to_base_frame(arm, &behind[arm]) - to_base_frame(arm, &at[arm]);
+            assert!((d.x + 0.06).abs() < 1e-9, "arm {arm}: {d:?} is not behind");
+        }
+        assert_eq!(
+            take_over(false, sponge_m, &pose(behind, 2.0)).phase(),
+            SpongePhase::Approach,
+            "in the corridor behind the ends"
+        );
+        let beside = [behind[0] + 0.03 * Vector3::y(), behind[1]];
+        assert_eq!(
+            take_over(false, sponge_m, &pose(beside, 2.0)).phase(),
+            SpongePhase::Reach,
+            "one hand off the corridor"
+        );
         let e = try_take_over(false, sponge_m, &follower[..7], &follower)
             .expect_err("one arm's angles");
         assert!(e.contains("14"), "{e}");
