@@ -102,20 +102,25 @@ const AT_GRIP_M: f64 = 0.015;
 /// How far behind the grip point the approach corridor reaches (the pre-grasp is 0.10 m
 /// behind) [m].
 const CORRIDOR_M: f64 = 0.12;
-/// A gripper closed further than this cannot close on the sponge's 59 mm any more: its
-/// fingers are narrower than the sponge [rad] (100 mm open at 1.0 rad, 20 mm/rad).
-const STRADDLE_MAX_RAD: f64 = 2.5;
+/// How far off the approach line the corridor reaches [m]: open (100 mm) fingers clear the
+/// 59 mm sponge by 20 mm a side, and the approach from there ends at the grip point.
+const CORRIDOR_ACROSS_M: f64 = 0.03;
+/// A gripper closed further than this can no longer close around the sponge's 59 mm: its
+/// fingers stand 62 mm apart (100 mm open at 1.0 rad, 20 mm/rad) [rad]. Policies close as
+/// they arrive (session 30: 2.8 rad, 64 mm, at the grip point 1–2 cm off).
+const STRADDLE_MAX_RAD: f64 = 2.9;
 
 /// Where an operator taking over goes on from when the sponge is not in both grips: `offset`
 /// is each hand's grip centre less its grip point (the approach's end; arm base frame, +x
 /// towards the sponge), `gripper` each gripper's angle. Both hands at their grip points with
 /// the fingers open enough to straddle the sponge: [`SpongePhase::Close`]; both in the
-/// corridor behind the ends (within [`AT_GRIP_M`] of the approach line, at most
+/// corridor behind the ends (within [`CORRIDOR_ACROSS_M`] of the approach line, at most
 /// [`CORRIDOR_M`] behind): [`SpongePhase::Approach`]; else [`SpongePhase::Reach`].
 fn ungripped_start(offset: [Vector3<f64>; 2], gripper: [f64; 2]) -> SpongePhase {
-    let across = |d: &Vector3<f64>| d.y.abs() < AT_GRIP_M && d.z.abs() < AT_GRIP_M;
-    let in_corridor = |d: &Vector3<f64>| across(d) && d.x > -CORRIDOR_M && d.x < AT_GRIP_M;
-    let at_grip = |d: &Vector3<f64>| across(d) && d.x.abs() < AT_GRIP_M;
+    let across = |d: &Vector3<f64>, m: f64| d.y.abs() < m && d.z.abs() < m;
+    let in_corridor =
+        |d: &Vector3<f64>| across(d, CORRIDOR_ACROSS_M) && d.x > -CORRIDOR_M && d.x < AT_GRIP_M;
+    let at_grip = |d: &Vector3<f64>| across(d, AT_GRIP_M) && d.x.abs() < AT_GRIP_M;
     if offset.iter().all(at_grip) && gripper.iter().all(|g| *g < STRADDLE_MAX_RAD) {
         SpongePhase::Close
     } else if offset.iter().all(in_corridor) {
@@ -688,7 +693,7 @@ mod tests {
         let grip = [0, 1].map(|arm| layout.grip_point_m(arm) + Vector3::new(0.0, 0.0, 0.05));
         let follower = pose(grip, 2.0);
         let op = take_over(false, sponge_m, &follower);
-        assert_eq!(op.phase(), SpongePhase::Reach);
+        assert_eq!(op.phase(), SpongePhase::Reach, "5 cm above the grip points");
         let theirs = own_plan(&moved);
         for phase in [SpongePhase::Approach, SpongePhase::Lift] {
             let (mine, theirs) = (waypoint_m(&op, phase), waypoint_m(&theirs, phase));
@@ -708,9 +713,9 @@ mod tests {
             "at the grip points with the fingers open"
         );
         assert_eq!(
-            take_over(false, sponge_m, &pose(at, 4.5)).phase(),
+            take_over(false, sponge_m, &pose(at, 3.0)).phase(),
             SpongePhase::Approach,
-            "at the grip points, the fingers closed on nothing: open on the approach"
+            "at the grip points, the fingers too far closed: open on the approach"
         );
         // 6 cm behind each end (the arms face each other along x, the left one from −x).
         let behind = [at[0] - 0.06 * Vector3::x(), at[1] + 0.06 * Vector3::x()];
@@ -723,7 +728,7 @@ mod tests {
             SpongePhase::Approach,
             "in the corridor behind the ends"
         );
-        let beside = [behind[0] + 0.03 * Vector3::y(), behind[1]];
+        let beside = [behind[0] + 0.05 * Vector3::y(), behind[1]];
         assert_eq!(
             take_over(false, sponge_m, &pose(beside, 2.0)).phase(),
             SpongePhase::Reach,
