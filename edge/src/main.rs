@@ -182,11 +182,12 @@ enum Command {
         /// from wherever the policy left it — the follower holds while the leader is brought to
         /// its pose, then the operator re-plans the rest of the task from that state (from the
         /// close with the cup, or the sponge in both hands, in the grip: held where it is, the
-        /// grip felt to settle, then the lift; else from the reach) and finishes it by
-        /// teleoperation. That part is
-        /// recorded as a demonstration (takeover-*.mcap in --takeover-out) for `bilat-brain
-        /// train --data`; one that does not finish the task goes to failed/ inside it. The
-        /// operator reads the instruction, as in `collect`.
+        /// grip felt to settle, then the lift; else from the reach — on the sponge from the
+        /// close or the approach when both hands are already at or behind its ends) and
+        /// finishes it by teleoperation. That part is recorded as a demonstration
+        /// (takeover-*.mcap in --takeover-out) for `bilat-brain train --data`; one that does
+        /// not finish the task goes to failed/ inside it. The operator reads the instruction,
+        /// as in `collect`.
         #[arg(long, value_name = "SECONDS")]
         takeover_after: Option<f64>,
         /// Folder of the takeover demonstrations [default: <--out>/takeover].
