@@ -104,6 +104,12 @@ pub fn replay_chunk(obs: &Observation, leader: &[JointState], robot: &str) -> Ac
     }
 }
 
+/// How long the edge must stay silent before a replay brain takes the trial as over. A
+/// lockstep edge waits for every answer, so a busy machine can stall it between two
+/// observations; at 0.5 s a loaded CI stopped answering mid-trial, and the edge then waited
+/// out `LOCKSTEP_WAIT_S` at every observation.
+pub const TRIAL_OVER_SILENCE: Duration = Duration::from_secs(5);
+
 /// The stand-in brain: a listening Zenoh peer with a brain liveliness token, subscribed to
 /// every robot's observations and publishing on one robot's action key.
 pub struct ReplayBrain {
@@ -146,19 +152,21 @@ impl ReplayBrain {
     }
 
     /// Answers every observation (which must carry `instruction`) with the demonstration's
-    /// leader until the trial is over (no observation for 0.5 s after the first) or `timeout`.
-    /// Returns the number of observations answered.
+    /// leader until the trial is over (no observation for [`TRIAL_OVER_SILENCE`] after the
+    /// first) or `timeout`. Returns the number of observations answered.
     pub fn serve(&self, leader: &[JointState], instruction: &str, timeout: Duration) -> u32 {
         let deadline = Instant::now() + timeout;
         let mut answered = 0u32;
+        let mut last = Instant::now();
         while Instant::now() < deadline {
-            let Ok(Some(sample)) = self.observations.recv_timeout(Duration::from_millis(500))
+            let Ok(Some(sample)) = self.observations.recv_timeout(Duration::from_millis(100))
             else {
-                if answered > 0 {
+                if answered > 0 && last.elapsed() > TRIAL_OVER_SILENCE {
                     break; // the trial is over
                 }
                 continue;
             };
+            last = Instant::now();
             let obs: Observation = decode(&sample.payload().to_bytes()).expect("Observation");
             assert_eq!(obs.instruction, instruction);
             let chunk = replay_chunk(&obs, leader, &self.robot);
