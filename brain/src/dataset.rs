@@ -1314,6 +1314,24 @@ pub(crate) mod tests {
         wr.finish().expect("finish");
     }
 
+    /// A folder `name` with `episodes` synthetic 300-tick recordings (offsets 0, 1, …), loaded
+    /// at 4-step chunks, no validation split and no DABI, plus `cfg`'s other settings.
+    fn synthetic_dataset(name: &str, episodes: usize, cfg: DatasetConfig) -> (PathBuf, Dataset) {
+        let d = dir(name);
+        for i in 0..episodes {
+            let path = d.join(format!("{i}.mcap"));
+            write_episode(&path, "softly grasp the cup", 300, i as f64, true);
+        }
+        let cfg = DatasetConfig {
+            chunk: 4,
+            val_fraction: 0.0,
+            dabi: false,
+            ..cfg
+        };
+        let ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        (d, ds)
+    }
+
     fn dir(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("bilat-ds-{name}-{}", std::process::id()));
         std::fs::remove_dir_all(&d).ok();
@@ -1326,15 +1344,7 @@ pub(crate) mod tests {
     /// do not count.
     #[test]
     fn motion_onsets_are_the_ends_of_pauses() {
-        let d = dir("onsets");
-        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
-        let cfg = DatasetConfig {
-            chunk: 4,
-            val_fraction: 0.0,
-            dabi: false,
-            ..DatasetConfig::default()
-        };
-        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (d, mut ds) = synthetic_dataset("onsets", 1, DatasetConfig::default());
         assert_eq!(ds.train.len(), 1, "one sequence without DABI");
         let dof = ds.spec.dof();
         let sd = ds.state_dim();
@@ -1372,16 +1382,7 @@ pub(crate) mod tests {
     /// takeover episode count only when asked for.
     #[test]
     fn grip_transitions_leave_takeovers_out_unless_asked() {
-        let d = dir("transitions");
-        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
-        write_episode(&d.join("b.mcap"), "softly grasp the cup", 300, 1.0, true);
-        let cfg = DatasetConfig {
-            chunk: 4,
-            val_fraction: 0.0,
-            dabi: false,
-            ..DatasetConfig::default()
-        };
-        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (d, mut ds) = synthetic_dataset("transitions", 2, DatasetConfig::default());
         assert_eq!(ds.train.len(), 2, "one sequence per episode without DABI");
         let dof = ds.spec.dof();
         let sd = ds.state_dim();
@@ -1409,16 +1410,11 @@ pub(crate) mod tests {
     /// ramping; a pause that ends the sequence stays whole.
     #[test]
     fn trimmed_pauses_keep_their_start_and_the_squeeze_ramp() {
-        let d = dir("trim");
-        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
         let cfg = DatasetConfig {
-            chunk: 4,
-            val_fraction: 0.0,
-            dabi: false,
             trim_pauses_s: Some(0.02),
             ..DatasetConfig::default()
         };
-        let mut ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
+        let (d, mut ds) = synthetic_dataset("trim", 1, cfg);
         let dof = ds.spec.dof();
         let sd = ds.state_dim();
         let g = 2 * dof + ds.spec.gripper_indices()[0];
@@ -1476,18 +1472,12 @@ pub(crate) mod tests {
     /// A 300-tick recording loaded without DABI and with a rest clock (`gripped`: the
     /// gripped rule), in its scratch folder.
     fn rest_clock_dataset(name: &str, gripped: bool) -> (PathBuf, Dataset) {
-        let d = dir(name);
-        write_episode(&d.join("a.mcap"), "softly grasp the cup", 300, 0.0, true);
         let cfg = DatasetConfig {
-            chunk: 4,
-            val_fraction: 0.0,
-            dabi: false,
             rest_clock: true,
             rest_clock_gripped: gripped,
             ..DatasetConfig::default()
         };
-        let ds = Dataset::load(std::slice::from_ref(&d), cfg).expect("load");
-        (d, ds)
+        synthetic_dataset(name, 1, cfg)
     }
 
     /// The rest-clock input for `rest_s` seconds at rest.
