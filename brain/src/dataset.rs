@@ -102,6 +102,15 @@ pub struct DatasetConfig {
     /// motion. `None` keeps every step. Default `None`.
     #[serde(default)]
     pub trim_pauses_s: Option<f64>,
+    /// Training data only: keep at most this much [s] of the arm's stillness an episode
+    /// starts with (the operator's wait before the reach; its grippers may open meanwhile),
+    /// whatever [`Self::trim_pauses_s`] says of
+    /// the other pauses ([`kept_frames`]). The start pose is the same at every moment of that
+    /// wait, so its samples teach "stay" where the reach must begin, and a policy starts late;
+    /// unlike cutting every pause this leaves the stillness that stops the arm at the object
+    /// alone. `None` keeps it. Default `None`.
+    #[serde(default)]
+    pub trim_start_s: Option<f64>,
 }
 
 /// With [`DatasetConfig::relative_actions`]: which targets besides the arm angles are
@@ -148,6 +157,7 @@ impl Default for DatasetConfig {
             rest_clock: false,
             rest_clock_gripped: false,
             trim_pauses_s: None,
+            trim_start_s: None,
         }
     }
 }
@@ -699,7 +709,7 @@ impl Dataset {
                 if len == 0 {
                     continue;
                 }
-                let frames = kept_frames(e, phase, len, config.trim_pauses_s);
+                let frames = kept_frames(e, phase, len, config.trim_pauses_s, config.trim_start_s);
                 trimmed += len - frames.len();
                 let s = Sequence {
                     episode: i,
@@ -903,16 +913,25 @@ impl Dataset {
 }
 
 /// The frames a DABI sequence (phase `phase`, `len` frames) of `e` keeps: every one, or with
-/// `trim_s` the pauses cut short ([`DatasetConfig::trim_pauses_s`]). A pause is a run of
-/// frames at which every leader joint, grippers included, is slower than [`REST_SPEED_RAD_S`];
-/// of each it keeps the first `trim_s` and, after those, the frames at which some gripper's
-/// leader torque still differs by more than [`GRIP_SQUEEZE_NM`] from where it ends the pause
-/// (a squeeze still ramping up is part of the grip, not of the wait). The stillness that ends
-/// the sequence is kept whole: nothing follows it, so staying is the task's end, not a wait.
-pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -> Vec<usize> {
-    let Some(trim_s) = trim_s else {
+/// `trim_s` the pauses cut short ([`DatasetConfig::trim_pauses_s`]) and with `start_s` the
+/// arm's stillness the sequence starts with ([`DatasetConfig::trim_start_s`]: the frames
+/// before any leader arm joint, grippers aside, is faster than [`REST_SPEED_RAD_S`], of which
+/// it keeps the first `start_s`; a sequence in which the arm never moves stays whole). A pause
+/// is a run of frames at which every leader joint, grippers included, is slower than
+/// [`REST_SPEED_RAD_S`]; of each it keeps the first `trim_s` and, after those, the frames at which some gripper's leader torque still differs by more
+/// than [`GRIP_SQUEEZE_NM`] from where it ends the pause (a squeeze still ramping up is part of
+/// the grip, not of the wait). The stillness that ends the sequence is kept whole: nothing
+/// follows it, so staying is the task's end, not a wait.
+pub fn kept_frames(
+    e: &Episode,
+    phase: usize,
+    len: usize,
+    trim_s: Option<f64>,
+    start_s: Option<f64>,
+) -> Vec<usize> {
+    if trim_s.is_none() && start_s.is_none() {
         return (0..len).collect();
-    };
+    }
     let d = e.state_dim();
     let dof = e.spec.dof();
     let grippers = e.spec.gripper_indices();
@@ -921,9 +940,24 @@ pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -
         &e.leader[t * d..(t + 1) * d]
     };
     let still = |k: usize| (0..dof).all(|j| leader(k)[dof + j].abs() < REST_SPEED_RAD_S);
-    let keep_steps = (trim_s / (e.tick_period_s * e.ticks_per_frame as f64)).round() as usize;
+    let frame_s = e.tick_period_s * e.ticks_per_frame as f64;
+    let steps = |s: f64| (s / frame_s).round() as usize;
     let mut out = Vec::with_capacity(len);
     let mut k = 0;
+    if let Some(start_s) = start_s {
+        // The start's wait is the arm's: the grippers may open meanwhile (the sponge
+        // operator opens them as it waits).
+        let arm_still = |k: usize| {
+            (0..dof)
+                .filter(|j| !grippers.contains(j))
+                .all(|j| leader(k)[dof + j].abs() < REST_SPEED_RAD_S)
+        };
+        let end = (0..len).find(|&i| !arm_still(i)).unwrap_or(len);
+        if end < len {
+            out.extend(0..end.min(steps(start_s)));
+            k = end;
+        }
+    }
     while k < len {
         if !still(k) {
             out.push(k);
@@ -931,6 +965,11 @@ pub fn kept_frames(e: &Episode, phase: usize, len: usize, trim_s: Option<f64>) -
             continue;
         }
         let end = (k..len).find(|&i| !still(i)).unwrap_or(len);
+        let Some(keep_steps) = trim_s.map(steps) else {
+            out.extend(k..end);
+            k = end;
+            continue;
+        };
         let last = leader(end - 1);
         out.extend((k..end).filter(|&i| {
             end == len
@@ -1406,6 +1445,46 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&d).ok();
     }
 
+    /// `trim_start_s` cuts only the stillness a sequence starts with; the pauses after it
+    /// stay whole unless `trim_pauses_s` cuts them too.
+    #[test]
+    fn the_start_trim_cuts_the_first_stillness_only() {
+        let (d, mut ds) = synthetic_dataset("trim-start", 1, DatasetConfig::default());
+        let dof = ds.spec.dof();
+        let sd = ds.state_dim();
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // Frame k is tick 10 k. Still over ticks 0–99 (frames 0–9) and 150–249 (frames
+        // 15–24); joint 0 moves at 0.5 rad/s otherwise; no grip torque anywhere.
+        for k in 0..e.ticks() {
+            let still = k < 100 || (150..250).contains(&k);
+            for j in 0..dof {
+                e.leader[k * sd + dof + j] = if still || j > 0 { 0.0 } else { 0.5 };
+                e.leader[k * sd + 2 * dof + j] = 0.0;
+            }
+        }
+        let frames = |trim, start| kept_frames(e, 0, 30, trim, start);
+        let start_cut: Vec<usize> = (0..2).chain(10..30).collect();
+        assert_eq!(frames(None, Some(0.02)), start_cut);
+        // With both, the start keeps its 0.02 s and the later pause its 0.05 s.
+        let both: Vec<usize> = (0..2).chain(10..20).chain(25..30).collect();
+        assert_eq!(frames(Some(0.05), Some(0.02)), both);
+        // The pause trim alone cuts the start to its own length.
+        let pauses: Vec<usize> = (0..5).chain(10..20).chain(25..30).collect();
+        assert_eq!(frames(Some(0.05), None), pauses);
+        // A gripper opening during the arm's wait (as the sponge operator's does) leaves the
+        // start's wait a wait for the start trim, and no pause for the pause trim.
+        let g = ds.spec.gripper_indices()[0];
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        for k in 0..100 {
+            e.leader[k * sd + dof + g] = 0.5;
+        }
+        let frames = |trim, start| kept_frames(e, 0, 30, trim, start);
+        assert_eq!(frames(None, Some(0.02)), start_cut);
+        let later: Vec<usize> = (0..20).chain(25..30).collect();
+        assert_eq!(frames(Some(0.05), None), later);
+        std::fs::remove_dir_all(&d).ok();
+    }
+
     /// A pause cut by `trim_pauses_s` keeps its first frames and those of a squeeze still
     /// ramping; a pause that ends the sequence stays whole.
     #[test]
@@ -1432,11 +1511,14 @@ pub(crate) mod tests {
         // The pause keeps its first 2 frames (0.02 s) and frame 7, where the squeeze is still
         // more than 0.01 N·m short of its hold; frames 8–19 go.
         let expect: Vec<usize> = (0..8).chain(20..30).collect();
-        assert_eq!(kept_frames(e, 0, 30, Some(0.02)), expect);
-        assert_eq!(kept_frames(e, 0, 30, None), (0..30).collect::<Vec<_>>());
+        assert_eq!(kept_frames(e, 0, 30, Some(0.02), None), expect);
+        assert_eq!(
+            kept_frames(e, 0, 30, None, None),
+            (0..30).collect::<Vec<_>>()
+        );
         // Cut off at frame 15, the pause ends the sequence and stays whole.
         assert_eq!(
-            kept_frames(e, 0, 15, Some(0.02)),
+            kept_frames(e, 0, 15, Some(0.02), None),
             (0..15).collect::<Vec<_>>()
         );
         // A sequence over the kept frames skips the pause: a chunk that starts in it runs on

@@ -228,6 +228,12 @@ enum Command {
         /// otherwise teach "stay" on the observation that must then start the next motion
         #[arg(long, value_name = "SECONDS", value_parser = parse_trim)]
         trim_pauses: Option<f64>,
+        /// Cut the arm's stillness each demonstration starts with (the operator's wait before
+        /// the reach, the grippers may open meanwhile) to at most SECONDS, leaving every other pause as it is: the start pose is
+        /// the same all through that wait, so its samples teach "stay" where the reach must
+        /// begin. Wins over --trim-pauses for the start
+        #[arg(long, value_name = "SECONDS", value_parser = parse_trim)]
+        trim_start: Option<f64>,
         /// Add the instruction's token to every action query of the decoder too, not only to
         /// the encoder's tokens, so each predicted action sees the instruction directly.
         /// Default: the config's (`cpu`: true, `paper`: false, as in the paper)
@@ -486,6 +492,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             elapsed_time,
             rest_clock,
             trim_pauses,
+            trim_start,
             language_in_queries,
             velocity_noise,
             torque_noise,
@@ -537,6 +544,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 rest_clock: rest_clock.is_some(),
                 rest_clock_gripped: rest_clock == Some(RestClockKind::Gripped),
                 trim_pauses_s: trim_pauses,
+                trim_start_s: trim_start,
                 ..DatasetConfig::default()
             };
             let ds = Dataset::load_split(&data, &val_data, ds_cfg)?;
@@ -561,8 +569,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ds.len(true),
                 if ds.config.dabi { " (DABI ×10)" } else { "" }
             );
-            if let Some(trim) = ds.config.trim_pauses_s {
-                println!("pauses cut to {trim} s: {} steps dropped", ds.trimmed_steps);
+            match (ds.config.trim_pauses_s, ds.config.trim_start_s) {
+                (None, None) => {}
+                (pauses, start) => println!(
+                    "pauses cut to {}, the start's stillness to {}: {} steps dropped",
+                    pauses.map_or("– (kept)".into(), |s| format!("{s} s")),
+                    start
+                        .or(pauses)
+                        .map_or("– (kept)".into(), |s| format!("{s} s")),
+                    ds.trimmed_steps
+                ),
             }
             let stop = Arc::new(AtomicBool::new(false));
             {
