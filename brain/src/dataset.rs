@@ -104,11 +104,10 @@ pub struct DatasetConfig {
     pub trim_pauses_s: Option<f64>,
     /// Training data only: keep at most this much [s] of the arm's stillness an episode
     /// starts with (the operator's wait before the reach; its grippers may open meanwhile),
-    /// whatever [`Self::trim_pauses_s`] says of
-    /// the other pauses ([`kept_frames`]). The start pose is the same at every moment of that
-    /// wait, so its samples teach "stay" where the reach must begin, and a policy starts late;
-    /// unlike cutting every pause this leaves the stillness that stops the arm at the object
-    /// alone. `None` keeps it. Default `None`.
+    /// whatever [`Self::trim_pauses_s`] says of the other pauses ([`kept_frames`]). The start
+    /// pose is the same at every moment of that wait, so its samples teach "stay" where the
+    /// reach must begin, and a policy starts late; unlike cutting every pause this leaves the
+    /// stillness that stops the arm at the object alone. `None` keeps it. Default `None`.
     #[serde(default)]
     pub trim_start_s: Option<f64>,
 }
@@ -918,9 +917,9 @@ impl Dataset {
 /// before any leader arm joint, grippers aside, is faster than [`REST_SPEED_RAD_S`], of which
 /// it keeps the first `start_s`; a sequence in which the arm never moves stays whole). A pause
 /// is a run of frames at which every leader joint, grippers included, is slower than
-/// [`REST_SPEED_RAD_S`]; of each it keeps the first `trim_s` and, after those, the frames at which some gripper's leader torque still differs by more
-/// than [`GRIP_SQUEEZE_NM`] from where it ends the pause (a squeeze still ramping up is part of
-/// the grip, not of the wait). The stillness that ends the sequence is kept whole: nothing
+/// [`REST_SPEED_RAD_S`]; of each it keeps the first `trim_s` and, after those, the frames at
+/// which some gripper's leader torque still differs by more than [`GRIP_SQUEEZE_NM`] from
+/// where it ends the pause (a squeeze still ramping up is part of the grip, not of the wait). The stillness that ends the sequence is kept whole: nothing
 /// follows it, so staying is the task's end, not a wait.
 pub fn kept_frames(
     e: &Episode,
