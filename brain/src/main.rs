@@ -229,9 +229,9 @@ enum Command {
         #[arg(long, value_name = "SECONDS", value_parser = parse_trim)]
         trim_pauses: Option<f64>,
         /// Cut the arm's stillness each demonstration starts with (the operator's wait before
-        /// the reach, the grippers may open meanwhile) to at most SECONDS, leaving every other pause as it is: the start pose is
-        /// the same all through that wait, so its samples teach "stay" where the reach must
-        /// begin. Wins over --trim-pauses for the start
+        /// the reach, the grippers may open meanwhile) to at most SECONDS, leaving every other
+        /// pause as it is: the start pose is the same all through that wait, so its samples
+        /// teach "stay" where the reach must begin. Wins over --trim-pauses for the start
         #[arg(long, value_name = "SECONDS", value_parser = parse_trim)]
         trim_start: Option<f64>,
         /// Add the instruction's token to every action query of the decoder too, not only to
