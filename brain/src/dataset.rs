@@ -919,8 +919,9 @@ impl Dataset {
 /// is a run of frames at which every leader joint, grippers included, is slower than
 /// [`REST_SPEED_RAD_S`]; of each it keeps the first `trim_s` and, after those, the frames at
 /// which some gripper's leader torque still differs by more than [`GRIP_SQUEEZE_NM`] from
-/// where it ends the pause (a squeeze still ramping up is part of the grip, not of the wait). The stillness that ends the sequence is kept whole: nothing
-/// follows it, so staying is the task's end, not a wait.
+/// where it ends the pause (a squeeze still ramping up is part of the grip, not of the wait).
+/// The stillness that ends the sequence is kept whole: nothing follows it, so staying is the
+/// task's end, not a wait.
 pub fn kept_frames(
     e: &Episode,
     phase: usize,
