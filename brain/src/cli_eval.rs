@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context as _;
 use bilat_brain::closed_loop::{self, EvalConfig};
-use bilat_brain::demo::{self, DEMO_TRAIN_STEPS, DemoConfig};
+use bilat_brain::demo::{self, DemoConfig};
 use bilat_brain::text::EncoderKind;
 
 /// `bilat-brain evaluate`.
@@ -88,23 +88,25 @@ pub struct DemoArgs {
     /// demo-out-sponge for sponge twisting).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Demonstrations per instruction.
-    #[arg(long, default_value_t = demo::DEMO_EPISODES)]
-    demos: usize,
+    /// Demonstrations per instruction (default 3 for the cup, 10 for the sponge).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    demos: Option<u64>,
     /// Seed of the first demonstration; both instructions use the same seeds (paired layouts).
     #[arg(long, default_value_t = 0)]
     demo_seed: u64,
-    /// Training steps per model.
-    #[arg(long, default_value_t = DEMO_TRAIN_STEPS)]
-    train_steps: u64,
+    /// Training steps per model (default 3000 for the cup, 8000 for the sponge).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    train_steps: Option<u64>,
     /// Training seeds per model, averaged when served (`bilat-brain train --members`): each
-    /// one costs a training. In lockstep trials on the demo's data, single trainings picked
-    /// 0–4 cups of 10 (mean 1.3), ensembles of two 2–5, one of four 6 (ARCHITECTURE.md,
-    /// "Policy status"). Default 2 for the cup, 1 for the sponge (its model costs twice as
-    /// much per pass; two would not keep real time on 2 cores).
+    /// one costs a training. In lockstep trials on the cup demo's data, single trainings
+    /// picked 0–4 cups of 10 (mean 1.3), ensembles of two 2–5, one of four 6; on the sponge,
+    /// four 8000-step trainings twist with grade ○ where two of them grade △
+    /// (ARCHITECTURE.md, "Policy status"). Default 2 for the cup, 4 for the sponge.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=64))]
     members: Option<u16>,
-    /// Extra argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta --train-arg=1.
+    /// Argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta
+    /// --train-arg=1. Replaces the task's own: none for the cup; for the sponge
+    /// `--trim-start 0.05 --trim-pauses 0.05 --gripper-torque-noise 0.05`.
     #[arg(long, allow_hyphen_values = true)]
     train_arg: Vec<String>,
     /// Encoders to train, comma-separated (default: none, hashed and every encoder whose
@@ -123,13 +125,31 @@ pub struct DemoArgs {
     /// Run one instruction's trials at a time.
     #[arg(long)]
     sequential: bool,
-    /// Run the evaluation trials in sim time (`bilat-edge run --lockstep`; see `evaluate
-    /// --help`); the default runs them in real time.
-    #[arg(long)]
-    lockstep: bool,
+    #[command(flatten)]
+    clock: TrialClock,
     /// Redo every step (collect, train) even when the output folder has them.
     #[arg(long)]
     fresh: bool,
+}
+
+/// Sim-time or real-time trials: one of the two flags, or the task's default.
+#[derive(clap::Args, Debug)]
+struct TrialClock {
+    /// Run the evaluation trials in sim time (`bilat-edge run --lockstep`; see `evaluate
+    /// --help`): the default for the sponge, whose four-member model does not keep up with
+    /// both arms' edges in real time on 2 cores.
+    #[arg(long, conflicts_with = "real_time")]
+    lockstep: bool,
+    /// Run the evaluation trials in real time (the default for the cup).
+    #[arg(long)]
+    real_time: bool,
+}
+
+impl TrialClock {
+    /// Whether the trials run in sim time, given the task's default.
+    fn lockstep(&self, default: bool) -> bool {
+        (default || self.lockstep) && !self.real_time
+    }
 }
 
 /// Ctrl-C (and SIGTERM) sets the flag; the library kills its children and returns.
@@ -181,23 +201,30 @@ pub fn evaluate(a: EvaluateArgs) -> anyhow::Result<()> {
 
 /// `bilat-brain demo`.
 pub fn demo(a: DemoArgs) -> anyhow::Result<()> {
-    let out = a.out.unwrap_or_else(|| PathBuf::from(a.task.default_out()));
-    let cfg = DemoConfig {
-        task: a.task,
-        out,
-        demos: a.demos,
-        demo_seed: a.demo_seed,
-        train_steps: a.train_steps,
-        members: a.members.unwrap_or_else(|| a.task.default_members()),
-        train_args: a.train_arg,
-        encoders: a.encoders,
-        trials: a.trials,
-        seed: a.seed,
-        max_duration_s: a.max_duration_s,
-        sequential: a.sequential,
-        lockstep: a.lockstep,
-        fresh: a.fresh,
-    };
+    let mut cfg = DemoConfig::for_task(a.task);
+    if let Some(out) = a.out {
+        cfg.out = out;
+    }
+    if let Some(n) = a.demos {
+        cfg.demos = usize::try_from(n)?;
+    }
+    cfg.demo_seed = a.demo_seed;
+    if let Some(n) = a.train_steps {
+        cfg.train_steps = n;
+    }
+    if let Some(n) = a.members {
+        cfg.members = n;
+    }
+    if !a.train_arg.is_empty() {
+        cfg.train_args = a.train_arg;
+    }
+    cfg.encoders = a.encoders;
+    cfg.trials = a.trials;
+    cfg.seed = a.seed;
+    cfg.max_duration_s = a.max_duration_s;
+    cfg.sequential = a.sequential;
+    cfg.lockstep = a.clock.lockstep(cfg.lockstep);
+    cfg.fresh = a.fresh;
     let stop = stop_flag()?;
     let o = demo::run(&cfg, &stop)?;
     println!();

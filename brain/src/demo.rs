@@ -28,13 +28,6 @@ use crate::evaluate;
 use crate::procs::{self, Proc, create_dir};
 use crate::text::{self, EncoderKind};
 
-/// Training steps of every demo model (`--train-steps` overrides).
-pub const DEMO_TRAIN_STEPS: u64 = 3000;
-/// Training seeds averaged per cup model (`train --members`; `--members` overrides): two keep
-/// the demo within its 30 minutes (training takes twice as long as one model's).
-pub const DEMO_MEMBERS: u16 = 2;
-/// Demonstrations per instruction.
-pub const DEMO_EPISODES: usize = 3;
 /// The soft instruction of cup stacking.
 pub const SOFT: &str = "softly grasp the cup";
 /// The strong instruction of cup stacking.
@@ -79,14 +72,39 @@ impl DemoTask {
         }
     }
 
-    /// Training seeds averaged per model by default: [`DEMO_MEMBERS`] for the cup; one for
-    /// the sponge, whose 84-dim, 4-camera model costs twice the cup's per pass — with two
-    /// members its real-time trials started 47–51 % of their control ticks late on 2 cores
-    /// (session 17; one member: 6–11 %).
-    pub fn default_members(self) -> u16 {
+    /// How the demo makes this task's models and runs its trials unless told otherwise: the
+    /// recipe measured to work best within what the task allows (see [`Recipe`]).
+    pub fn recipe(self) -> Recipe {
         match self {
-            DemoTask::CupStacking => DEMO_MEMBERS,
-            DemoTask::SpongeTwisting => 1,
+            // Within the demo's 30 minutes on 2 cores: 3 + 3 demonstrations, two 3000-step
+            // trainings per model, real-time trials (ARCHITECTURE.md, "Policy status").
+            DemoTask::CupStacking => Recipe {
+                demos: 3,
+                train_steps: 3000,
+                members: 2,
+                train_args: &[],
+                lockstep: false,
+            },
+            // The recipe that twists the sponge with grade ○ (session 32: every stage 10/10,
+            // in band θ 0.91 / 0.89, τ 0.92 / 0.93): 10 + 10 demonstrations, four 8000-step
+            // trainings (two graded △), the operator's waits and pauses cut to 50 ms, noise
+            // on the felt grip. Sim-time trials: the 4-member pass does not keep up with both
+            // edges in real time on 2 cores (△ there; one edge at a time reached ○ with
+            // `--blend-chunks 14`). About 80 minutes of training on 2 cores.
+            DemoTask::SpongeTwisting => Recipe {
+                demos: 10,
+                train_steps: 8000,
+                members: 4,
+                train_args: &[
+                    "--trim-start",
+                    "0.05",
+                    "--trim-pauses",
+                    "0.05",
+                    "--gripper-torque-noise",
+                    "0.05",
+                ],
+                lockstep: true,
+            },
         }
     }
 
@@ -107,6 +125,21 @@ impl DemoTask {
     }
 }
 
+/// A task's default demo settings (`demo --help` lists the overrides).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recipe {
+    /// Demonstrations per instruction (`--demos`).
+    pub demos: usize,
+    /// Training steps per model (`--train-steps`).
+    pub train_steps: u64,
+    /// Training seeds averaged per model (`train --members`; `--members`).
+    pub members: u16,
+    /// Further `bilat-brain train` arguments (replaced by any `--train-arg`).
+    pub train_args: &'static [&'static str],
+    /// Trials in sim time (`--lockstep` / `--real-time`).
+    pub lockstep: bool,
+}
+
 /// Settings of the demo.
 #[derive(Debug, Clone)]
 pub struct DemoConfig {
@@ -114,16 +147,16 @@ pub struct DemoConfig {
     pub task: DemoTask,
     /// Output folder. Default `demo-out`.
     pub out: PathBuf,
-    /// Demonstrations per instruction. Default [`DEMO_EPISODES`].
+    /// Demonstrations per instruction. Default: the task's [`Recipe`].
     pub demos: usize,
     /// Seed of the first soft demonstration; the strong ones follow. Default 0.
     pub demo_seed: u64,
-    /// Training steps per model. Default [`DEMO_TRAIN_STEPS`].
+    /// Training steps per model. Default: the recipe's.
     pub train_steps: u64,
-    /// Ensemble members per model (`train --members`). Default
-    /// [`DemoTask::default_members`].
+    /// Ensemble members per model (`train --members`). Default: the recipe's.
     pub members: u16,
-    /// Extra arguments for every `bilat-brain train` (e.g. `--beta 1`).
+    /// Further arguments for every `bilat-brain train` (e.g. `--beta 1`). Default: the
+    /// recipe's.
     pub train_args: Vec<String>,
     /// Encoders to train; empty = `none`, `hashed` and every encoder whose files are here.
     pub encoders: Vec<EncoderKind>,
@@ -135,30 +168,38 @@ pub struct DemoConfig {
     pub max_duration_s: f64,
     /// One edge at a time in the evaluation.
     pub sequential: bool,
-    /// Evaluation trials in sim time (`bilat-edge run --lockstep`). Default false.
+    /// Evaluation trials in sim time (`bilat-edge run --lockstep`). Default: the recipe's.
     pub lockstep: bool,
     /// Redo everything instead of reusing complete steps.
     pub fresh: bool,
 }
 
-impl Default for DemoConfig {
-    fn default() -> Self {
+impl DemoConfig {
+    /// The demo of `task` by its [`Recipe`], into the task's default folder.
+    pub fn for_task(task: DemoTask) -> Self {
+        let r = task.recipe();
         Self {
-            task: DemoTask::default(),
-            out: PathBuf::from(DemoTask::default().default_out()),
-            demos: DEMO_EPISODES,
+            task,
+            out: PathBuf::from(task.default_out()),
+            demos: r.demos,
             demo_seed: 0,
-            train_steps: DEMO_TRAIN_STEPS,
-            members: DemoTask::default().default_members(),
-            train_args: Vec::new(),
+            train_steps: r.train_steps,
+            members: r.members,
+            train_args: r.train_args.iter().map(|a| (*a).to_owned()).collect(),
             encoders: Vec::new(),
             trials: 5,
             seed: 1000,
             max_duration_s: 20.0,
             sequential: false,
-            lockstep: false,
+            lockstep: r.lockstep,
             fresh: false,
         }
+    }
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self::for_task(DemoTask::default())
     }
 }
 
@@ -480,8 +521,13 @@ pub fn run(cfg: &DemoConfig, stop: &AtomicBool) -> Result<DemoOutcome, BrainErro
         3,
         &format!(
             "evaluating in closed loop: {} trial(s) per instruction and model (bilat-brain serve \
-             + bilat-edge run, real time)",
-            cfg.trials
+             + bilat-edge run, {})",
+            cfg.trials,
+            if cfg.lockstep {
+                "sim time: --lockstep"
+            } else {
+                "real time"
+            }
         ),
     );
     let mut eval = EvalConfig::new(
@@ -707,6 +753,22 @@ mod tests {
         }
         assert_eq!(DemoTask::from_name("juggling"), None);
         assert_eq!(DemoTask::SpongeTwisting.table(), "Table II");
+        // Every recipe's train arguments are flags with their values, in pairs.
+        for t in tasks {
+            let r = t.recipe();
+            assert!(
+                r.demos >= 1 && r.train_steps >= 1 && r.members >= 1,
+                "{r:?}"
+            );
+            assert_eq!(r.train_args.len() % 2, 0, "{r:?}");
+            assert!(r.train_args.iter().step_by(2).all(|a| a.starts_with("--")));
+            let c = DemoConfig::for_task(*t);
+            assert_eq!(
+                (c.demos, c.members, c.lockstep),
+                (r.demos, r.members, r.lockstep)
+            );
+            assert_eq!(c.out, PathBuf::from(t.default_out()));
+        }
         assert_eq!(
             DemoTask::SpongeTwisting.instructions(),
             ["softly twist the sponge", "strongly twist the sponge"]
