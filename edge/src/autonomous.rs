@@ -251,6 +251,7 @@ pub struct Blender {
     capacity: usize,
     blend: Blend,
     dof: usize,
+    window_s: Option<f64>,
 }
 
 impl Blender {
@@ -262,7 +263,28 @@ impl Blender {
             capacity: capacity.max(1),
             blend,
             dof,
+            window_s: None,
         }
+    }
+
+    /// Blends only the chunks answering observations at most `window_s` before now (and the
+    /// newest covering chunk, however old): the same span of predictions whatever the rate
+    /// the chunks come at, where the capacity alone spans more time when fewer arrive.
+    #[must_use]
+    pub fn with_window(mut self, window_s: Option<f64>) -> Self {
+        self.window_s = window_s;
+        self
+    }
+
+    /// The chunks blended at `t`, oldest first: those covering `t`, within the window.
+    fn blended(&self, t: f64) -> impl Iterator<Item = &Chunk> {
+        let newest = self.chunks.iter().rposition(|c| c.covers(t));
+        let oldest_t0 = self.window_s.map_or(f64::NEG_INFINITY, |w| t - w - 1e-9);
+        self.chunks
+            .iter()
+            .enumerate()
+            .filter(move |(i, c)| c.covers(t) && (c.t0_s >= oldest_t0 || Some(*i) == newest))
+            .map(|(_, c)| c)
     }
 
     /// Adds a chunk, keeping them ordered by observation time. Returns the chunk pushed out to
@@ -303,7 +325,7 @@ impl Blender {
         *out = Reference::zeros(self.dof);
         match self.blend {
             Blend::NewestWins => {
-                let Some(c) = self.chunks.iter().rev().find(|c| c.covers(t)) else {
+                let Some(c) = self.blended(t).last() else {
                     return false;
                 };
                 c.accumulate(t, 1.0, out);
@@ -313,9 +335,9 @@ impl Blender {
                 let mut total = 0.0;
                 // Weights relative to the largest (the oldest chunk's for m ≥ 0, the newest's
                 // for m < 0), so that no weight overflows.
-                let n = self.chunks.iter().filter(|c| c.covers(t)).count();
+                let n = self.blended(t).count();
                 let top = (-m * n.saturating_sub(1) as f64).max(0.0);
-                for (i, c) in self.chunks.iter().filter(|c| c.covers(t)).enumerate() {
+                for (i, c) in self.blended(t).enumerate() {
                     let w = (-m * i as f64 - top).exp();
                     c.accumulate(t, w, out);
                     total += w;
@@ -574,6 +596,48 @@ mod tests {
         let cup = cdr::encode(&chunk_msg("cell-1", 0.0, steps, 0.0)).unwrap();
         let err = check_chunk(&cup, &robot, &alpha, 0).unwrap_err();
         assert!(err.contains("robot spec"), "{err}");
+    }
+
+    /// A window blends the chunks of the last `window` seconds, however many arrived in
+    /// them; the newest covering chunk counts even when it is older than the window.
+    #[test]
+    fn a_window_blends_the_recent_chunks_and_always_the_newest() {
+        let dof = spec().dof();
+        let mut b = Blender::new(Blend::Ensemble { m: 0.0 }, dof, 32).with_window(Some(0.1));
+        // Chunks at 0.00 … 0.15 s with values 0, 0.1, 0.2, 0.3.
+        for k in 0..4 {
+            let t0 = f64::from(k) * 0.05;
+            b.push(check(&chunk_msg("cell-1", t0, 50, 0.1 * f64::from(k))).unwrap());
+        }
+        let base = check(&chunk_msg("cell-1", 0.0, 50, 0.0)).unwrap().angle[0];
+        let mut r = Reference::zeros(dof);
+        // At 0.2 s the window holds the chunks of 0.10 and 0.15 s: the mean of 0.2 and 0.3.
+        assert!(b.reference(0.2, &mut r));
+        assert!(
+            (r.angle[0] - base - 0.25).abs() < 1e-9,
+            "{}",
+            r.angle[0] - base
+        );
+        // At 0.4 s none is that recent: the newest (0.15 s, value 0.3) alone.
+        assert!(b.reference(0.4, &mut r));
+        assert!(
+            (r.angle[0] - base - 0.3).abs() < 1e-9,
+            "{}",
+            r.angle[0] - base
+        );
+        // Without the window all four blend at 0.2 s: mean 0.15.
+        let mut all = Blender::new(Blend::Ensemble { m: 0.0 }, dof, 32);
+        for k in 0..4 {
+            let t0 = f64::from(k) * 0.05;
+            all.push(check(&chunk_msg("cell-1", t0, 50, 0.1 * f64::from(k))).unwrap());
+        }
+        assert!(all.reference(0.2, &mut r));
+        assert!((r.angle[0] - base - 0.15).abs() < 1e-9);
+        // Newest-wins is unchanged by a window.
+        let mut n = Blender::new(Blend::NewestWins, dof, 32).with_window(Some(0.01));
+        n.push(check(&chunk_msg("cell-1", 0.0, 50, 0.1)).unwrap());
+        assert!(n.reference(0.3, &mut r));
+        assert!((r.angle[0] - base - 0.1).abs() < 1e-9);
     }
 
     #[test]

@@ -161,6 +161,12 @@ enum Command {
         /// the chunk length / --query-every).
         #[arg(long, default_value_t = 32, value_name = "N")]
         blend_chunks: usize,
+        /// Blend only the chunks answering the observations of the last MS milliseconds (and
+        /// always the newest): the same span of predictions whatever rate the chunks arrive
+        /// at, where `--blend-chunks` spans more time when the brain answers fewer frames
+        /// (several robots on one brain, a slow machine). Default: off.
+        #[arg(long, value_name = "MS")]
+        blend_window_ms: Option<f64>,
         /// Run in sim time instead of real time (simulation only): no pacing to the wall
         /// clock, and at every observation the loop waits for the brain's answer, which
         /// applies from the next tick. Outcomes then do not depend on how busy the machine is
@@ -324,6 +330,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             ensemble_m,
             query_every,
             blend_chunks,
+            blend_window_ms,
             lockstep,
             lockstep_latency_ms,
             wait_brain_s,
@@ -343,6 +350,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             cfg.wait_brain_s = wait_brain_s;
             cfg.query_every = query_every;
             cfg.chunk_capacity = blend_chunks;
+            cfg.blend_window_s = blend_window_ms.map(|ms| ms / 1000.0);
             cfg.lockstep = lockstep.then_some(Lockstep {
                 latency_s: lockstep_latency_ms / 1000.0,
             });

@@ -55,6 +55,9 @@ pub struct RunConfig {
     pub wait_brain_s: f64,
     /// Chunks kept for blending (the newest; `--blend-chunks`). Default 32.
     pub chunk_capacity: usize,
+    /// Blend only the chunks answering the last this many seconds of observations (and the
+    /// newest; `--blend-window-ms`). Default `None`: every chunk kept.
+    pub blend_window_s: Option<f64>,
     /// A trial ends this long after its last stage is reached [s]. Default 0.5.
     pub settle_s: f64,
     /// Ask the brain for a chunk every this many camera frames (an observation is published
@@ -90,6 +93,7 @@ impl RunConfig {
             blend: Blend::default(),
             wait_brain_s: 60.0,
             chunk_capacity: 32,
+            blend_window_s: None,
             settle_s: 0.5,
             query_every: 1,
             lockstep: None,
@@ -113,6 +117,13 @@ impl RunConfig {
         if self.chunk_capacity == 0 {
             return Err(EdgeError::Config(
                 "--blend-chunks must be ≥ 1 (the chunks kept for blending)".into(),
+            ));
+        }
+        if let Some(w) = self.blend_window_s
+            && !(w.is_finite() && w > 0.0)
+        {
+            return Err(EdgeError::Config(
+                "--blend-window-ms must be > 0 (the span of observations blended)".into(),
             ));
         }
         if let Some(l) = self.lockstep
@@ -494,7 +505,8 @@ impl Trial<'_> {
         let mut meta = begin_episode(&tap, cell_cfg, &spec, &cameras, MODE_AUTONOMOUS, seed)?;
 
         let mut lp = Loop {
-            blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity),
+            blender: Blender::new(cfg.blend, spec.dof(), cfg.chunk_capacity)
+                .with_window(cfg.blend_window_s),
             delayed: std::collections::VecDeque::new(),
             latency_s: cfg.lockstep.map_or(0.0, |l| l.latency_s),
             mode: Mode::Hold,
@@ -1070,6 +1082,18 @@ mod tests {
             cfg.lockstep = Some(Lockstep { latency_s: bad });
             let e = cfg.validate().expect_err("bad latency").to_string();
             assert!(e.contains("must be ≥ 0"), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_blend_window_must_be_positive() {
+        let mut cfg = config();
+        cfg.blend_window_s = Some(0.32);
+        cfg.validate().expect("a 320 ms window");
+        for bad in [0.0, -0.1, f64::NAN, f64::INFINITY] {
+            cfg.blend_window_s = Some(bad);
+            let e = cfg.validate().expect_err("bad window").to_string();
+            assert!(e.contains("--blend-window-ms must be > 0"), "{bad}: {e}");
         }
     }
 }
