@@ -85,12 +85,12 @@ impl DemoTask {
                 train_args: &[],
                 lockstep: false,
             },
-            // The recipe that twists the sponge with grade ○ (session 32: every stage 10/10,
-            // in band θ 0.91 / 0.89, τ 0.92 / 0.93): 10 + 10 demonstrations, four 8000-step
-            // trainings (two graded △), the operator's waits and pauses cut to 50 ms, noise
-            // on the felt grip. Sim-time trials: the 4-member pass does not keep up with both
-            // edges in real time on 2 cores (△ there; one edge at a time reached ○ with
-            // `--blend-chunks 14`). About 80 minutes of training on 2 cores.
+            // The recipe that twists the sponge in every trial (sessions 32–33: every stage
+            // 10/10 for two trainings of it, graded ○ and △ — the grip in the paper's bands or
+            // just under them): 10 + 10 demonstrations, four 8000-step trainings (two graded
+            // △), the operator's waits and pauses cut to 50 ms, noise on the felt grip.
+            // Sim-time trials: on 2 cores the 4-member pass answers both edges too seldom in
+            // real time (△ there). About 70 minutes of training on 2 cores.
             DemoTask::SpongeTwisting => Recipe {
                 demos: 10,
                 train_steps: 8000,
