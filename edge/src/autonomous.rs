@@ -325,7 +325,8 @@ impl Blender {
         *out = Reference::zeros(self.dof);
         match self.blend {
             Blend::NewestWins => {
-                let Some(c) = self.blended(t).last() else {
+                // The newest covering chunk: always among the blended, whatever the window.
+                let Some(c) = self.chunks.iter().rev().find(|c| c.covers(t)) else {
                     return false;
                 };
                 c.accumulate(t, 1.0, out);
