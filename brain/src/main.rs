@@ -84,7 +84,7 @@ enum Command {
     /// The whole pipeline in one command: collect soft and strong demonstrations, train Bi-ACT
     /// and Bi-LAT, evaluate in closed loop, print Table I (cup stacking) or, with `--task
     /// sponge-twisting`, Table II (bimanual sponge twisting), save a Rerun recording of a trial.
-    /// On 2 cores once built: about 16–20 minutes for the cup, about 90 for the sponge (its
+    /// On 2 cores once built: about 16–20 minutes for the cup, about 75 for the sponge (its
     /// recipe trains two four-member ensembles of 8000 steps).
     Demo(cli_eval::DemoArgs),
     // --- end of closed-loop evaluation and the demo ---
