@@ -814,6 +814,25 @@ impl Dataset {
         })
     }
 
+    /// Indices (into [`Dataset::sample`] of a split) of the *settled holds*: samples in which
+    /// every gripper of the spec squeezes something (its observed follower torque above
+    /// `min_nm` [N·m]) and the leader's grip torque stays within `settled_nm` of where it is
+    /// over the whole chunk — the object held, the force no longer ramping. There the next
+    /// grip torque equals the one the follower feels, so these are the samples on which a
+    /// policy can learn to copy its felt grip ([`crate::train::felt_grip`] measures how much).
+    pub fn grip_holds(&self, val: bool, min_nm: f32, settled_nm: f32) -> Vec<usize> {
+        let dof = self.spec.dof();
+        let grippers = self.spec.gripper_indices();
+        self.chunks_where(val, |e, a, b| {
+            !grippers.is_empty()
+                && grippers.iter().all(|&g| {
+                    let j = 2 * dof + g;
+                    e.follower[a + j].abs() > min_nm
+                        && (e.leader[b + j] - e.leader[a + j]).abs() < settled_nm
+                })
+        })
+    }
+
     /// Indices (into [`Dataset::sample`] of a split) of the *motion onsets*: samples whose
     /// follower arm is at rest (every non-gripper joint slower than `rest_rad_s`) while the
     /// leader's chunk moves some arm joint by more than `move_rad` between its first and last
@@ -1442,6 +1461,37 @@ pub(crate) mod tests {
         Arc::get_mut(&mut ds.episodes[1]).expect("sole owner").mode = MODE_TAKEOVER.into();
         assert_eq!(ds.grip_transitions(false, 0.01, false), per_episode);
         assert_eq!(ds.grip_transitions(false, 0.01, true), both);
+        std::fs::remove_dir_all(&d).ok();
+    }
+
+    /// Settled holds are the samples whose follower squeezes (torque above the floor, either
+    /// sign) while the leader's grip torque stays put over the chunk: not the ramp, not before
+    /// the grip, not a grip too light to count.
+    #[test]
+    fn grip_holds_are_the_settled_squeezes() {
+        let (d, mut ds) = synthetic_dataset("holds", 1, DatasetConfig::default());
+        let dof = ds.spec.dof();
+        let sd = ds.state_dim();
+        let g = ds.spec.gripper_indices()[0];
+        let e = Arc::get_mut(&mut ds.episodes[0]).expect("sole owner");
+        // The leader's grip ramps to −0.1 N·m over ticks 100–110 and holds; the follower feels
+        // +0.1 from tick 110 on, and only 0.005 from tick 250 (a grip too light to count).
+        for k in 0..e.ticks() {
+            e.leader[k * sd + 2 * dof + g] = -0.01 * (k.clamp(100, 110) - 100) as f32;
+            e.follower[k * sd + 2 * dof + g] = match k {
+                0..110 => 0.0,
+                110..250 => 0.1,
+                _ => 0.005,
+            };
+        }
+        // Frame t starts at tick 10 t, its chunk ends at tick 10 (t + 3): frames 11–24 feel
+        // the grip with the ramp behind them (frames 8–10 span the ramp).
+        let holds: Vec<usize> = (11..25).collect();
+        assert_eq!(ds.grip_holds(false, 0.015, 0.01), holds);
+        assert!(
+            ds.grip_holds(false, 0.2, 0.01).is_empty(),
+            "a floor above the grip"
+        );
         std::fs::remove_dir_all(&d).ok();
     }
 

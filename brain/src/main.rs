@@ -889,6 +889,34 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 for (instr, tau, n) in sens {
                     println!("  {instr:<32} {tau:7.4} N·m  ({n} samples)");
                 }
+                let felt = train::felt_grip(
+                    &policy.model,
+                    &ds,
+                    &mut cache,
+                    &meta.norm,
+                    true,
+                    samples,
+                    &device,
+                )?;
+                if !felt.is_empty() {
+                    println!(
+                        "felt grip on settled holds: the predicted grip torque at the end of the chunk, and its change when the follower's grippers read {} N·m less torque / {} rad more open / both (torque gain 1 = the policy copies the grip it feels, 0 = the reading does not move it):",
+                        train::FELT_TORQUE_STEP_NM,
+                        train::FELT_ANGLE_STEP_RAD
+                    );
+                    for f in &felt {
+                        println!(
+                            "  {:<32} {:7.4} N·m; {:+.4} / {:+.4} / {:+.4} N·m (torque gain {:.2}; {} samples)",
+                            f.instruction,
+                            f.predicted_nm,
+                            f.torque_delta_nm,
+                            f.angle_delta_nm,
+                            f.both_delta_nm,
+                            f.torque_gain(),
+                            f.samples
+                        );
+                    }
+                }
                 if let Some(path) = &trace {
                     let path = if members.len() > 1 {
                         let name = policy.dir.file_name().unwrap_or_default().to_string_lossy();

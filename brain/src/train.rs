@@ -739,6 +739,130 @@ pub fn instruction_sensitivity(
     Ok(out)
 }
 
+/// How much lower [N·m] the follower's grip torque reads in [`felt_grip`]'s perturbation.
+pub const FELT_TORQUE_STEP_NM: f32 = 0.01;
+/// How much more open [rad] the follower's grippers read in [`felt_grip`]'s perturbation.
+pub const FELT_ANGLE_STEP_RAD: f32 = 0.02;
+/// Smallest observed grip torque [N·m] of a settled hold ([`Dataset::grip_holds`]).
+const HOLD_MIN_NM: f32 = 0.015;
+
+/// A policy's answer to its own felt grip on the settled holds of one instruction
+/// ([`felt_grip`]): the predicted grip torque at the end of the chunk as recorded, and how it
+/// moves when the follower's grippers read [`FELT_TORQUE_STEP_NM`] less torque, read
+/// [`FELT_ANGLE_STEP_RAD`] more open, or both.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeltGrip {
+    /// The instruction.
+    pub instruction: String,
+    /// Settled-hold samples measured.
+    pub samples: usize,
+    /// Mean predicted grip torque as recorded [N·m].
+    pub predicted_nm: f32,
+    /// Its change with the grip torque read lower [N·m].
+    pub torque_delta_nm: f32,
+    /// Its change with the grippers read more open [N·m].
+    pub angle_delta_nm: f32,
+    /// Its change with both [N·m].
+    pub both_delta_nm: f32,
+}
+
+impl FeltGrip {
+    /// The share of a lower felt grip torque the policy passes on to its next grip torque:
+    /// 1 = it copies what it feels (in closed loop any shortfall of the follower then stays),
+    /// 0 = the reading does not move it.
+    pub fn torque_gain(&self) -> f32 {
+        -self.torque_delta_nm / FELT_TORQUE_STEP_NM
+    }
+}
+
+/// The "keep the force you feel" measurement: on the settled holds of the split
+/// ([`Dataset::grip_holds`]), each with its own instruction, the predicted grip torque (minus
+/// the leader grippers' τ, as in [`instruction_sensitivity`]) at the end of the chunk, and how
+/// much it drops when the follower's grippers read a weaker grip than recorded — lower torque,
+/// more open, or both. During a demonstrated hold the next grip torque equals the felt one, so
+/// a policy may learn to copy its reading; in closed loop the follower then keeps whatever
+/// grip it has, and one that holds a little under its reference lets the force sink to a
+/// lower level. Empty when the split has no holds (a robot without grippers, no grasp).
+pub fn felt_grip(
+    model: &Act,
+    ds: &Dataset,
+    cache: &mut EmbeddingCache,
+    norm: &crate::dataset::Normalization,
+    val: bool,
+    max_samples: usize,
+    device: &Device,
+) -> Result<Vec<FeltGrip>, BrainError> {
+    let d = ds.state_dim();
+    let dof = ds.spec.dof();
+    let grippers = ds.spec.gripper_indices();
+    let chunk = ds.config.chunk;
+    let grip = |a: &[f32], state_raw: &[f32]| -> f32 {
+        let mut v = a.to_vec();
+        norm.denormalize_action(&mut v, state_raw);
+        grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
+    };
+    let holds = ds.grip_holds(val, HOLD_MIN_NM, TRANSITION_THRESHOLD_NM);
+    let weaker_torque = |s: &mut Sample| {
+        for &g in &grippers {
+            let j = 2 * dof + g;
+            let step = -FELT_TORQUE_STEP_NM * s.state_raw[j].signum();
+            s.add_observed_noise(j, &[step / norm.state_std[j]]);
+        }
+    };
+    let more_open = |s: &mut Sample| {
+        for &g in &grippers {
+            s.shift_state(norm, g, -FELT_ANGLE_STEP_RAD);
+        }
+    };
+    let mut out = Vec::new();
+    for (k, instr) in ds.instructions.iter().enumerate() {
+        let mine: Vec<usize> = holds
+            .iter()
+            .copied()
+            .filter(|&i| ds.sample(val, i).instruction == k)
+            .collect();
+        let n = max_samples.min(mine.len());
+        if n == 0 {
+            continue;
+        }
+        let picked: Vec<usize> = (0..n).map(|m| mine[m * mine.len() / n]).collect();
+        // Sums over the samples: as recorded, torque read lower, more open, both.
+        let mut sums = [0.0_f64; 4];
+        for idx in picked.chunks(16) {
+            let base: Vec<Sample> = idx.iter().map(|&i| ds.sample(val, i)).collect();
+            for (v, sum) in sums.iter_mut().enumerate() {
+                let mut samples = base.clone();
+                for s in &mut samples {
+                    if v & 1 == 1 {
+                        weaker_torque(s);
+                    }
+                    if v & 2 == 2 {
+                        more_open(s);
+                    }
+                }
+                let batch = make_batch(ds, &samples, cache, device)?;
+                let pred: Vec<f32> = model
+                    .predict(&batch.state, &batch.images, batch.language.as_ref())?
+                    .flatten_all()?
+                    .to_vec1()?;
+                for (p, s) in pred.chunks(chunk * d).zip(&samples) {
+                    *sum += f64::from(grip(&p[(chunk - 1) * d..], &s.state_raw));
+                }
+            }
+        }
+        let mean = |v: usize| (sums[v] / n as f64) as f32;
+        out.push(FeltGrip {
+            instruction: instr.clone(),
+            samples: n,
+            predicted_nm: mean(0),
+            torque_delta_nm: mean(1) - mean(0),
+            angle_delta_nm: mean(2) - mean(0),
+            both_delta_nm: mean(3) - mean(0),
+        });
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::{LrSchedule, TrainConfig, add_training_noise, perturb};

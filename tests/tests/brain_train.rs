@@ -107,6 +107,18 @@ fn train_resume_and_evaluate_on_recorded_demonstrations() {
             && t.contains("strongly grasp the cup"),
         "{t}"
     );
+    // The felt-grip measurement finds the demonstrations' holds and reports a finite gain.
+    let gains: Vec<f64> = t
+        .lines()
+        .filter_map(|l| l.split("torque gain ").nth(1))
+        .filter_map(|r| r.split(';').next()?.trim().parse().ok())
+        .collect();
+    assert!(
+        t.contains("felt grip on settled holds")
+            && gains.len() == 2
+            && gains.iter().all(|g| g.is_finite()),
+        "{t}"
+    );
     // Bi-ACT trains too, and a training is reproducible: the same seed gives the same
     // weights byte for byte, another seed others.
     let biact = |name: &str, seed: &str| {
