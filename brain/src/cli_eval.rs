@@ -100,9 +100,9 @@ pub struct DemoArgs {
     /// Training seeds per model, averaged when served (`bilat-brain train --members`): each
     /// one costs a training. In lockstep trials on the cup demo's data, single trainings
     /// picked 0–4 cups of 10 (mean 1.3), ensembles of two 2–5, one of four 6; on the sponge,
-    /// ensembles of four 8000-step trainings twisted in every trial (grade ○ once, △ once),
-    /// two of those trainings graded △ (ARCHITECTURE.md, "Policy status"). Default 2 for the
-    /// cup, 4 for the sponge.
+    /// every ensemble of four 8000-step trainings tried twisted in every trial (four of them:
+    /// grade ○ once, △ three times), pairs of those trainings graded △ and one alone missed
+    /// grabs (ARCHITECTURE.md, "Policy status"). Default 2 for the cup, 4 for the sponge.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=64))]
     members: Option<u16>,
     /// Argument for every `bilat-brain train` (repeatable), e.g. --train-arg=--beta

@@ -678,6 +678,44 @@ pub fn train(
     })
 }
 
+/// The grip torque of one action row [N·m]: minus the leader grippers' τ (the force the
+/// follower is driven to under 4ch control), averaged over the grippers; `row` normalised,
+/// `state_raw` the observation it answers.
+fn grip_of(
+    ds: &Dataset,
+    norm: &crate::dataset::Normalization,
+    row: &[f32],
+    state_raw: &[f32],
+) -> f32 {
+    let dof = ds.spec.dof();
+    let grippers = ds.spec.gripper_indices();
+    let mut v = row.to_vec();
+    norm.denormalize_action(&mut v, state_raw);
+    grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
+}
+
+/// The grip torque ([`grip_of`]) at the end of the chunk the policy predicts for each sample.
+fn chunk_end_grips(
+    model: &Act,
+    ds: &Dataset,
+    norm: &crate::dataset::Normalization,
+    samples: &[Sample],
+    cache: &mut EmbeddingCache,
+    device: &Device,
+) -> Result<Vec<f32>, BrainError> {
+    let (d, chunk) = (ds.state_dim(), ds.config.chunk);
+    let batch = make_batch(ds, samples, cache, device)?;
+    let pred: Vec<f32> = model
+        .predict(&batch.state, &batch.images, batch.language.as_ref())?
+        .flatten_all()?
+        .to_vec1()?;
+    Ok(pred
+        .chunks(chunk * d)
+        .zip(samples)
+        .map(|(p, s)| grip_of(ds, norm, &p[(chunk - 1) * d..], &s.state_raw))
+        .collect())
+}
+
 /// Mean predicted grip torque [N·m] — minus the leader gripper's τ, which is the force the
 /// follower is driven to under 4ch control — per instruction on the *same* observations: the
 /// grasp-onset samples of the split (where the recorded grip torque rises by more than 0.01 N·m
@@ -695,13 +733,7 @@ pub fn instruction_sensitivity(
     device: &Device,
 ) -> Result<Vec<(String, f32, usize)>, BrainError> {
     let d = ds.state_dim();
-    let dof = ds.spec.dof();
-    let grippers = ds.spec.gripper_indices();
-    let grip = |a: &[f32], state_raw: &[f32]| -> f32 {
-        let mut v = a.to_vec();
-        norm.denormalize_action(&mut v, state_raw);
-        grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
-    };
+    let grip = |a: &[f32], state_raw: &[f32]| grip_of(ds, norm, a, state_raw);
     let chunk = ds.config.chunk;
     // Onsets: transitions where the grip tightens (not releases).
     let onset: Vec<usize> = ds
@@ -724,13 +756,8 @@ pub fn instruction_sensitivity(
             for s in &mut samples {
                 s.instruction = k;
             }
-            let batch = make_batch(ds, &samples, cache, device)?;
-            let pred: Vec<f32> = model
-                .predict(&batch.state, &batch.images, batch.language.as_ref())?
-                .flatten_all()?
-                .to_vec1()?;
-            for (p, s) in pred.chunks(chunk * d).zip(&samples) {
-                sum += f64::from(grip(&p[(chunk - 1) * d..], &s.state_raw));
+            for g in chunk_end_grips(model, ds, norm, &samples, cache, device)? {
+                sum += f64::from(g);
                 count += 1;
             }
         }
@@ -792,15 +819,8 @@ pub fn felt_grip(
     max_samples: usize,
     device: &Device,
 ) -> Result<Vec<FeltGrip>, BrainError> {
-    let d = ds.state_dim();
     let dof = ds.spec.dof();
     let grippers = ds.spec.gripper_indices();
-    let chunk = ds.config.chunk;
-    let grip = |a: &[f32], state_raw: &[f32]| -> f32 {
-        let mut v = a.to_vec();
-        norm.denormalize_action(&mut v, state_raw);
-        grippers.iter().map(|&g| -v[2 * dof + g]).sum::<f32>() / grippers.len().max(1) as f32
-    };
     let holds = ds.grip_holds(val, HOLD_MIN_NM, TRANSITION_THRESHOLD_NM);
     let weaker_torque = |s: &mut Sample| {
         for &g in &grippers {
@@ -840,13 +860,8 @@ pub fn felt_grip(
                         more_open(s);
                     }
                 }
-                let batch = make_batch(ds, &samples, cache, device)?;
-                let pred: Vec<f32> = model
-                    .predict(&batch.state, &batch.images, batch.language.as_ref())?
-                    .flatten_all()?
-                    .to_vec1()?;
-                for (p, s) in pred.chunks(chunk * d).zip(&samples) {
-                    *sum += f64::from(grip(&p[(chunk - 1) * d..], &s.state_raw));
+                for g in chunk_end_grips(model, ds, norm, &samples, cache, device)? {
+                    *sum += f64::from(g);
                 }
             }
         }
